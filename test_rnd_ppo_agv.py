@@ -1,0 +1,398 @@
+"""Tests for rnd_ppo_agv.py. Run: python -m pytest -q"""
+import math
+import os
+
+import numpy as np
+import pymunk
+import pytest
+
+import rnd_ppo_agv as agv
+
+PAPER = {  # Section IV: start, target spots, MaxStep, arena side
+    "simple_static": ((-5, -8), [(5, -1.5)], 2000, 20),
+    "simple_dynamic": ((-5, -8), [(5, -1.5), (-8, -1.0)], 2000, 20),
+    "complex_static": ((-12, -16), [(17, 15)], 3000, 40),
+    "complex_dynamic": ((-12, -16), [(15, 2), (15, -17), (-17, 15)], 4000, 40),
+}
+
+
+def open_scene(**kw):
+    """A user-built 20 x 20 scene without shelves (straight paths), for scripted episodes."""
+    args = dict(name="open", side=20.0, start=(0.0, 0.0), targets=((0.0, 5.0),), shelves=(),
+                max_steps=50, ray_length=20.0)
+    args.update(kw)
+    return agv.Scene(**args)
+
+
+def drive_to_target(arena, gain=1.0):
+    """Proportional controller towards each copy's target: a scripted policy."""
+    gap = arena.target_positions - arena.positions
+    return np.clip(gain * gap, -1, 1)
+
+
+# ---------------------------------------------------------------------------------------------
+# 1-2. Scenes and shelves
+# ---------------------------------------------------------------------------------------------
+
+def test_scenes_match_the_paper():
+    assert list(agv.SCENES) == list(PAPER)
+    for name, (start, targets, max_steps, side) in PAPER.items():
+        s = agv.SCENES[name]
+        assert s.start == start and list(s.targets) == targets
+        assert s.max_steps == max_steps and s.side == side
+        walls = s.boxes[:4]  # four walls whose inner faces are at +-side/2
+        assert {w[2] for w in walls if w[0] < -side / 2} >= {-side / 2}
+        assert max(w[1] for w in walls) == side / 2 and min(w[3] for w in walls) == -side / 2
+
+
+def test_dynamic_targets_are_drawn_uniformly_from_the_spots():
+    for name in ("simple_dynamic", "complex_dynamic"):
+        arena = agv.AGVArena(name, num_envs=300, seed=1)
+        counts = {}
+        for seed in range(10):
+            arena.reset(seed=seed)
+            for t in map(tuple, arena.target_positions):
+                counts[t] = counts.get(t, 0) + 1
+        spots = set(agv.SCENES[name].targets)
+        assert set(counts) == spots
+        expected = 3000 / len(spots)
+        for c in counts.values():  # a 5-sigma band around the uniform count
+            assert abs(c - expected) < 5 * math.sqrt(expected)
+
+
+def segment_blocked(a, b, box, samples=2000):
+    t = np.linspace(0, 1, samples)[:, None]
+    p = np.array(a) * (1 - t) + np.array(b) * t
+    x0, z0, x1, z1 = box
+    return bool(((p[:, 0] > x0) & (p[:, 0] < x1) & (p[:, 1] > z0) & (p[:, 1] < z1)).any())
+
+
+def reachable_cells(scene, res=0.1):
+    """Flood fill from the start over a grid whose free cells keep the AGV clear of every box."""
+    h = scene.side / 2
+    c = np.arange(-h + res / 2, h, res)
+    x, z = np.meshgrid(c, c, indexing="ij")
+    free = np.ones_like(x, dtype=bool)
+    for x0, z0, x1, z1 in scene.boxes:
+        dx = np.maximum(np.maximum(x0 - x, 0), x - x1)
+        dz = np.maximum(np.maximum(z0 - z, 0), z - z1)
+        free &= np.hypot(dx, dz) > agv.AGV_RADIUS + agv.CONTACT_SKIN
+    cell = lambda p: (int((p[0] + h) / res), int((p[1] + h) / res))
+    reach = np.zeros_like(free)
+    reach[cell(scene.start)] = True
+    while True:
+        grown = reach.copy()
+        grown[1:] |= reach[:-1]
+        grown[:-1] |= reach[1:]
+        grown[:, 1:] |= reach[:, :-1]
+        grown[:, :-1] |= reach[:, 1:]
+        grown &= free
+        if (grown == reach).all():
+            return reach, cell
+        reach = grown
+
+
+@pytest.mark.parametrize("name", list(PAPER))
+def test_shelves_block_every_straight_path_and_leave_every_target_reachable(name):
+    scene = agv.SCENES[name]
+    assert len(scene.shelves) >= (3 if name.startswith("simple") else 6)
+    reach, cell = reachable_cells(scene)
+    for target in scene.targets:
+        # (a) the straight line from the start is blocked by a shelf
+        assert any(segment_blocked(scene.start, target, s) for s in scene.shelves), target
+        # (b) a path of AGV-clear cells leads from the start to the target
+        assert reach[cell(target)], f"{name}: target {target} unreachable"
+        # (c) neither start nor target overlaps a shelf
+        for shelf in scene.shelves:
+            assert agv.box_distance(target, shelf) > agv.TARGET_RADIUS
+            assert agv.box_distance(scene.start, shelf) > agv.AGV_RADIUS
+
+
+def test_reachability_search_can_fail():
+    # A wall of shelves across the arena cuts the target off: the search must say so.
+    scene = open_scene(shelves=((-10.0, 2.0, 10.0, 3.0),))
+    reach, cell = reachable_cells(scene)
+    assert not reach[cell(scene.targets[0])]
+
+
+def test_bad_user_scenes_are_refused():
+    with pytest.raises(ValueError, match="overlaps a shelf"):
+        open_scene(shelves=((-1.0, 4.0, 1.0, 6.0),))
+    with pytest.raises(ValueError, match="inside the walls"):
+        open_scene(targets=((9.8, 0.0),))
+
+
+# ---------------------------------------------------------------------------------------------
+# 3-5. Physics, targets, episodes, Eq. (2)
+# ---------------------------------------------------------------------------------------------
+
+def test_agent_body_and_timing_constants():
+    arena = agv.AGVArena("simple_static")
+    body = arena.bodies[0]
+    assert body.mass == 1.0 and body.moment == math.inf
+    (circle,) = [s for s in body.shapes]
+    assert circle.radius == 0.5
+    assert agv.PHYSICS_DT == 0.02 and agv.DECISION_PERIOD == 5
+    assert 2.0 <= agv.TOP_SPEED <= 5.0
+
+
+def test_full_force_reaches_top_speed_and_actions_are_clipped():
+    scene = open_scene(side=200.0, targets=((0.0, 90.0),), max_steps=10_000)
+    a, b = agv.AGVArena(scene), agv.AGVArena(scene)
+    a.reset(), b.reset()
+    for _ in range(100):  # 10 s at full force along +x
+        a.step([[1.0, 0.0]])
+        b.step([[7.0, 0.0]])  # clipped to 1.0
+    assert a.velocities[0, 0] == pytest.approx(agv.TOP_SPEED, rel=1e-3)
+    assert abs(a.velocities[0, 1]) < 1e-12
+    np.testing.assert_array_equal(a.positions, b.positions)
+
+
+def test_one_decision_holds_the_force_for_five_physics_steps():
+    arena = agv.AGVArena(open_scene())
+    arena.reset()
+    arena.step([[0.5, 0.0]])
+    v, x = 0.0, 0.0
+    for _ in range(5):  # pymunk's integrator: move with v, then damp v and add F/m dt
+        x += v * agv.PHYSICS_DT
+        v = v * agv.DAMPING ** agv.PHYSICS_DT + 0.5 * agv.FORCE_MAX / agv.AGV_MASS * agv.PHYSICS_DT
+    assert arena.positions[0, 0] == pytest.approx(x, rel=1e-9)
+    assert arena.velocities[0, 0] == pytest.approx(v, rel=1e-9)
+
+
+@pytest.mark.parametrize("name", ["simple_static", "complex_static"])
+def test_random_full_forces_never_leave_the_arena_or_enter_a_shelf(name):
+    scene, n = agv.SCENES[name], 64
+    arena = agv.AGVArena(scene, num_envs=n, seed=0)
+    arena.reset()
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for _ in range(100_000 // n + 1):
+        arena.step(rng.choice([-1.0, 1.0], size=(n, 2)))   # maximal forces, random directions
+        p = arena.positions
+        assert (np.abs(p) <= scene.side / 2 - agv.AGV_RADIUS + 0.05).all()
+        for box in scene.shelves:
+            d = np.array([agv.box_distance(q, box) for q in p])
+            worst = max(worst, (agv.AGV_RADIUS - d).max())
+    assert worst <= 0.05
+
+
+def test_scripted_episode_terminates_on_touch_with_eq2_rewards():
+    arena = agv.AGVArena(open_scene(max_steps=200))
+    obs, _ = arena.reset()
+    rewards, steps = [], 0
+    while True:
+        before = np.linalg.norm(arena.target_positions - arena.positions)
+        obs, r, term, trunc, info = arena.step(drive_to_target(arena))
+        rewards.append(r[0])
+        steps += 1
+        if term[0] or trunc[0]:
+            break
+    assert term[0] and not trunc[0]
+    assert before > 1.0                                     # not touching before the last step
+    last = info["final_obs"][0]
+    # the final obs was taken at the end of the decision, within one decision of travel
+    assert np.hypot(last[0] - last[3], last[2] - last[5]) <= 1.0 + agv.TOP_SPEED * 0.1
+    assert rewards[-1] == 5.0
+    assert rewards[:-1] == [-1.0 / 200] * (steps - 1)
+    assert info["episode"]["r"][0] == pytest.approx(5.0 - (steps - 1) / 200)
+    assert info["episode"]["l"][0] == steps and info["_episode"][0]
+    # same-step auto-reset: the returned obs is the new episode's first
+    np.testing.assert_allclose(obs[0, [0, 2]], arena.scene.start)
+    np.testing.assert_array_equal(obs[0, 6:8], 0.0)
+
+
+def test_maxstep_truncates_without_terminating():
+    arena = agv.AGVArena(open_scene(max_steps=10))
+    arena.reset()
+    for k in range(10):
+        obs, r, term, trunc, info = arena.step([[0.0, -0.5]])  # away from the target
+        assert r[0] == pytest.approx(-0.1) and not term[0]
+        assert trunc[0] == (k == 9)
+    assert info["_final_obs"][0] and info["episode"]["l"][0] == 10
+    assert info["final_obs"][0, 2] < -0.5 and obs[0, 2] == 0.0   # final obs vs new start
+
+
+def test_touch_is_detected_within_a_decision():
+    # The agent passes the target tangentially: touching at a physics step in the middle of a
+    # decision must count even if the decision ends with the agent already past it.
+    scene = open_scene(start=(-5.0, 0.0), targets=((0.0, 0.99),), max_steps=500)
+    arena = agv.AGVArena(scene)
+    arena.reset()
+    done = False
+    for _ in range(200):
+        _, _, term, _, info = arena.step([[1.0, 0.0]])
+        if term[0]:
+            done = True
+            break
+    assert done
+
+
+# ---------------------------------------------------------------------------------------------
+# 6-7. Observation and ray casting
+# ---------------------------------------------------------------------------------------------
+
+def test_observation_layout_at_the_start():
+    arena = agv.AGVArena(open_scene(targets=((0.0, 5.0),), ray_length=8.0))
+    obs, _ = arena.reset()
+    assert obs.shape == (1, 76) and obs.dtype == np.float32
+    np.testing.assert_array_equal(obs[0, :8], [0, 0.5, 0, 0, 0.5, 5, 0, 0])
+    rays = obs[0, 8:].reshape(17, 4)
+    # heading +z at start: ray 0 (360 sensor) and ray 13 (forward, offset 0) see the target
+    for k in (0, 13):
+        np.testing.assert_allclose(rays[k], [0, 1, 0, 4.5 / 8], rtol=1e-6)
+    # ray 5 points at -z: the wall at 10 m is beyond the 8 m ray: nothing hit
+    np.testing.assert_array_equal(rays[5], [0, 0, 1, 1])
+    # ray 10 (heading - 60 degrees) hits the wall at x = 10: 10 / cos(30 deg) > 8, nothing;
+    # ray 3 at 90 + 108 = 198 degrees hits the wall x = -10 at 10 / cos(18 deg) > 8, nothing
+    np.testing.assert_array_equal(rays[3], [0, 0, 1, 1])
+
+
+def test_sensors_turn_with_the_heading():
+    arena = agv.AGVArena(open_scene(targets=((0.0, 8.0),), max_steps=500))
+    arena.reset()
+    for _ in range(5):
+        obs, *_ = arena.step([[1.0, 0.0]])
+    assert arena.headings[0] == pytest.approx(0.0, abs=1e-9)    # moving along +x
+    x = arena.positions[0, 0]
+    ray0 = obs[0, 8:12]                                          # ray 0 now points along +x
+    np.testing.assert_allclose(ray0, [1, 0, 0, (10 - x) / 20], rtol=1e-5)
+
+
+def reference_space(scene, target):
+    """A pymunk space holding the boxes the rays see (no contact skin) and a target sensor."""
+    space = pymunk.Space()
+    for x0, z0, x1, z1 in scene.boxes:
+        box = pymunk.Poly(space.static_body, [(x0, z0), (x1, z0), (x1, z1), (x0, z1)])
+        box.collision_type = agv.WALL
+        space.add(box)
+    circle = pymunk.Circle(space.static_body, agv.TARGET_RADIUS, tuple(target))
+    circle.sensor, circle.collision_type = True, agv.TARGET   # pymunk 7 queries see sensors
+    space.add(circle)
+    return space
+
+
+def pymunk_ray(space, start, angle, length):
+    end = (start[0] + length * math.cos(angle), start[1] + length * math.sin(angle))
+    hit = space.segment_query_first(tuple(start), end, 0.0, pymunk.ShapeFilter())
+    if hit is None:
+        return math.inf, 2
+    return hit.alpha * length, {agv.WALL: 0, agv.TARGET: 1}[hit.shape.collision_type]
+
+
+@pytest.mark.parametrize("name", ["simple_dynamic", "complex_dynamic"])
+def test_numpy_rays_match_pymunk_segment_queries(name):
+    scene, rng = agv.SCENES[name], np.random.default_rng(4)
+    shelves = np.array(scene.shelves)
+    poses, seen = 0, set()
+    while poses < 300:
+        p = rng.uniform(-scene.side / 2 + 0.5, scene.side / 2 - 0.5, 2)
+        t = rng.uniform(-scene.side / 2 + 0.5, scene.side / 2 - 0.5, 2)
+        if min(agv.box_distance(q, s) for q in (p, t) for s in scene.shelves) < 0.5:
+            continue
+        if np.hypot(*(p - t)) < 1.0:
+            continue
+        poses += 1
+        space = reference_space(scene, t)
+        angles = rng.uniform(-math.pi, math.pi) + agv.RAY_OFFSETS
+        dist, kind = agv.cast_rays(p[None], angles[None], scene.side / 2, shelves, t[None],
+                                   agv.TARGET_RADIUS, scene.ray_length)
+        for k, angle in enumerate(angles):
+            d_ref, kind_ref = pymunk_ray(space, p, angle, scene.ray_length)
+            assert kind[0, k] == kind_ref
+            if kind_ref != 2:
+                assert dist[0, k] == pytest.approx(d_ref, abs=1e-4)
+            seen.add(kind_ref)
+    assert seen == {0, 1, 2}    # walls/shelves, targets and misses were all exercised
+
+
+def test_observed_rays_match_pymunk_along_random_trajectories():
+    arena = agv.AGVArena("complex_dynamic", num_envs=8, seed=5)
+    obs, _ = arena.reset()
+    rng, L = np.random.default_rng(5), arena.scene.ray_length
+    for _ in range(20):
+        obs, *_ = arena.step(rng.uniform(-1, 1, (8, 2)))
+        for i in range(8):
+            space = reference_space(arena.scene, arena.target_positions[i])
+            rays = obs[i, 8:].reshape(17, 4)
+            for k, angle in enumerate(arena.headings[i] + agv.RAY_OFFSETS):
+                d_ref, kind_ref = pymunk_ray(space, arena.positions[i], angle, L)
+                assert np.argmax(rays[k, :3]) == kind_ref
+                assert rays[k, 3] == pytest.approx(min(d_ref / L, 1.0), abs=1e-4 / L)
+
+
+# ---------------------------------------------------------------------------------------------
+# 8-10. Vector API, determinism, bad input
+# ---------------------------------------------------------------------------------------------
+
+def test_vector_api_shapes_and_state_arrays():
+    arena = agv.AGVArena("complex_dynamic", num_envs=5, seed=0)
+    obs, info = arena.reset()
+    assert obs.shape == (5, 76) and obs.dtype == np.float32 and info == {}
+    obs, r, term, trunc, info = arena.step(np.zeros((5, 2)))
+    assert r.shape == term.shape == trunc.shape == (5,)
+    assert term.dtype == trunc.dtype == bool
+    assert info["final_obs"].shape == (5, 76) and info["_final_obs"].shape == (5,)
+    for a in (arena.positions, arena.velocities, arena.target_positions):
+        assert a.shape == (5, 2)
+    assert arena.headings.shape == (5,)
+
+
+def test_copies_never_interact():
+    alone, crowd = agv.AGVArena("simple_static", 1, seed=0), agv.AGVArena("simple_static", 3, 0)
+    alone.reset(), crowd.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        a = rng.uniform(-1, 1, (3, 2))
+        o1, *_ = alone.step(a[:1])
+        o3, *_ = crowd.step(a)
+        np.testing.assert_allclose(o3[0], o1[0], atol=1e-9)
+    assert not np.allclose(crowd.positions[0], crowd.positions[1])
+
+
+def test_same_seed_is_bit_identical_and_seeds_change_dynamic_targets():
+    def run(seed):
+        arena = agv.AGVArena("simple_dynamic", num_envs=4, seed=seed)
+        obs, _ = arena.reset()
+        rng, out, targets = np.random.default_rng(7), [obs], []
+        for _ in range(1000):
+            obs, *_ = arena.step(rng.uniform(-1.5, 1.5, (4, 2)))
+            out.append(obs)
+            targets.append(arena.target_positions.copy())
+        return np.stack(out), np.stack(targets)
+    (o1, t1), (o2, _) = run(11), run(11)
+    assert o1.tobytes() == o2.tobytes()
+    draws = [agv.AGVArena("simple_dynamic", 16, seed=s).reset()[0][:, 3:6] for s in (1, 2)]
+    assert not np.array_equal(*draws)
+
+
+def test_bad_input_is_refused():
+    with pytest.raises(ValueError, match="simple_static, simple_dynamic"):
+        agv.AGVArena("warehouse")
+    arena = agv.AGVArena("simple_static", num_envs=2)
+    arena.reset()
+    for bad in (np.zeros(2), np.zeros((2, 3)), np.zeros((1, 2)), np.zeros((2, 2, 1))):
+        with pytest.raises(ValueError, match="shape"):
+            arena.step(bad)
+    for value in (np.nan, np.inf, -np.inf):
+        with pytest.raises(ValueError, match="NaN or inf"):
+            arena.step([[0.0, 0.0], [value, 0.0]])
+    with pytest.raises(ValueError, match="num_envs"):
+        agv.AGVArena("simple_static", num_envs=0)
+
+
+# ---------------------------------------------------------------------------------------------
+# 11-12. Benchmark and scene figures (smoke tests: they run and write what they say)
+# ---------------------------------------------------------------------------------------------
+
+def test_scene_pictures_are_written(tmp_path):
+    paths = agv.plot_scenes(tmp_path)
+    assert sorted(os.path.basename(p) for p in paths) == sorted(
+        f"scene_{n}.png" for n in PAPER)
+    for p in paths:
+        with open(p, "rb") as f:
+            assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def test_benchmark_counts_env_steps():
+    assert agv.benchmark_env("simple_static", 4, decisions=10) > 0
