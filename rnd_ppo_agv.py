@@ -16,13 +16,64 @@ Run:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import json
 import math
 import os
+import signal
 import time
 
 import numpy as np
 import pymunk
+import torch
+from torch import nn
+
+
+def _setting(default, help):
+    return dataclasses.field(default=default, metadata={"help": help})
+
+
+@dataclasses.dataclass
+class Config:
+    """Every setting of a run. Each field is also a command-line flag (num_envs -> --num-envs)."""
+    scene: str = _setting("simple_static", "warehouse layout, a name in SCENES")
+    algo: str = _setting("rnd_ppo", "rnd_ppo, or ppo: the same loop with beta = 0 and no "
+                         "predictor training (the paper's baseline)")
+    seed: int = _setting(1, "seeds torch, numpy and the arena; the same seed repeats a run")
+    total_timesteps: int = _setting(300_000, "training length in decisions summed over all envs "
+                                    "(ML-Agents' Step, the paper's x-axis)")
+    num_envs: int = _setting(16, "arena copies stepped together; T_m holds num_envs x num_steps "
+                             "decisions")
+    num_steps: int = _setting(64, "decisions per env per iteration (ML-Agents' time horizon): "
+                              "longer sees further before bootstrapping, updates less often")
+    device: str = _setting("auto", "auto, cpu or cuda (auto takes cuda when there is one)")
+    out: str = _setting("", "run directory (default runs/<scene>__<algo>__s<seed>)")
+    # Algorithm 1's inputs and the PPO/RND hyper-parameters
+    alpha: float = _setting(1.0, "alpha, weight of the normalised extrinsic reward r_e (line 15)")
+    beta: float = _setting(0.5, "beta, weight of the normalised intrinsic reward r_i (line 15): "
+                           "higher explores more, lower exploits sooner")
+    n_pre: int = _setting(4, "N_pre, predictor optimisation steps per iteration (lines 7-12): "
+                          "more makes visited states stop being novel sooner")
+    epochs: int = _setting(3, "E, passes of PPO over T_m per iteration (line 17)")
+    batch_size: int = _setting(256, "B, minibatch size of the PPO and predictor updates")
+    clip_eps: float = _setting(0.2, "epsilon of Eq. (6): how far one update may move the ratio")
+    gamma: float = _setting(0.99, "discount: how far ahead rewards count")
+    gae_lambda: float = _setting(0.95, "GAE lambda (Eq. (4) is lambda = 1): lower trades variance "
+                                 "for bias")
+    lr: float = _setting(3e-4, "Adam learning rate of policy and critic, decayed linearly to 0")
+    rnd_lr: float = _setting(1e-4, "Adam learning rate of the RND predictor f_hat")
+    ent_coef: float = _setting(5e-3, "entropy bonus: keeps the policy's noise from collapsing "
+                               "too early")
+    vf_coef: float = _setting(0.5, "weight of the critic's squared error in the loss")
+    max_grad_norm: float = _setting(0.5, "gradient norm clip of each PPO step")
+    hidden: int = _setting(128, "units per hidden layer of policy and critic (ML-Agents: 128)")
+    layers: int = _setting(2, "hidden layers of policy and critic (ML-Agents: 2)")
+    rnd_hidden: int = _setting(64, "units per hidden layer of f and f_hat")
+    rnd_k: int = _setting(64, "k, output size of f and f_hat (Eq. (3) compares R^k vectors)")
+    warmup_steps: int = _setting(2048, "random-policy decisions that warm up the observation "
+                                 "normaliser before iteration 1 (counted as steps)")
+    torch_threads: int = _setting(1, "torch CPU threads; small MLPs run fastest on 1")
 
 # =============================================================================================
 # Section II -- the AGV path-planning arena
@@ -328,6 +379,521 @@ class AGVArena:
 
 
 # =============================================================================================
+# Section III -- RND (Eq. 3) and PPO (Eqs. 4-6)
+# =============================================================================================
+
+OBS_CLIP = 5.0   # normalised observations are clipped to [-5, 5], as in the RND paper
+
+
+class RunningMeanStd:
+    """Running mean and variance of a stream of arrays (Chan et al.'s parallel update)."""
+
+    def __init__(self, shape=()):
+        self.mean, self.var, self.count = np.zeros(shape), np.ones(shape), 1e-4
+
+    def update(self, x):
+        x = np.asarray(x, dtype=np.float64).reshape(-1, *self.mean.shape)
+        mean, var, n = x.mean(0), x.var(0), len(x)
+        delta, total = mean - self.mean, self.count + n
+        self.mean = self.mean + delta * n / total
+        self.var = (self.var * self.count + var * n + delta ** 2 * self.count * n / total) / total
+        self.count = total
+
+    def normalise(self, x, clip=OBS_CLIP):
+        """(x - mean) / std, clipped to [-clip, clip]: the RND paper's observation normalisation."""
+        return np.clip((x - self.mean) / np.sqrt(self.var + 1e-8), -clip, clip).astype(np.float32)
+
+    def state_dict(self):
+        return {"mean": torch.as_tensor(self.mean), "var": torch.as_tensor(self.var),
+                "count": float(self.count)}
+
+    def load_state_dict(self, state):
+        self.mean, self.var = state["mean"].numpy(), state["var"].numpy()
+        self.count = state["count"]
+
+
+class RewardNormaliser:
+    """Divides a reward stream by the running std of its discounted return (lines 13-14).
+
+    The RND paper's recipe: keep a per-env discounted sum R <- gamma R + r, track its variance
+    over time and envs, and scale rewards by 1 / std(R) so that one reward scale fits any task.
+    """
+
+    def __init__(self, num_envs, gamma):
+        self.ret, self.gamma, self.rms = np.zeros(num_envs), gamma, RunningMeanStd()
+
+    def __call__(self, rewards):
+        """rewards (T, num_envs) in time order -> normalised rewards, same shape."""
+        returns = np.empty_like(rewards)
+        for t, r in enumerate(rewards):
+            self.ret = self.gamma * self.ret + r
+            returns[t] = self.ret
+        self.rms.update(returns)
+        return rewards / np.sqrt(self.rms.var + 1e-8)
+
+    def state_dict(self):
+        return {"ret": torch.as_tensor(self.ret), "rms": self.rms.state_dict()}
+
+    def load_state_dict(self, state):
+        self.ret = state["ret"].numpy()
+        self.rms.load_state_dict(state["rms"])
+
+
+def mlp(sizes, act=nn.Tanh, out_gain=1.0):
+    """Linear layers with orthogonal init (the PPO implementation details) and `act` between."""
+    layers = []
+    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+        last = i == len(sizes) - 2
+        layer = nn.Linear(a, b)
+        nn.init.orthogonal_(layer.weight, out_gain if last else math.sqrt(2))
+        nn.init.zeros_(layer.bias)
+        layers += [layer] if last else [layer, act()]
+    return nn.Sequential(*layers)
+
+
+class ActorCritic(nn.Module):
+    """pi_theta(a|s): a Gaussian over the 2 forces with a state-independent log-std; V(s).
+
+    The env receives the sample clipped to [-1, 1]; PPO stores the unclipped sample and its
+    log-prob, so Eq. (5)'s ratio compares probabilities of the same action.
+    """
+
+    def __init__(self, hidden=128, layers=2):
+        super().__init__()
+        self.actor = mlp([OBS_DIM] + [hidden] * layers + [2], out_gain=0.01)
+        self.critic = mlp([OBS_DIM] + [hidden] * layers + [1], out_gain=1.0)
+        self.log_std = nn.Parameter(torch.zeros(2))
+
+    def value(self, s):
+        return self.critic(s).squeeze(-1)
+
+    def dist(self, s):
+        return torch.distributions.Normal(self.actor(s), self.log_std.exp())
+
+    def act(self, s):
+        """Sample a ~ pi(.|s); returns a, log pi(a|s), V(s) (used while collecting T_m)."""
+        d = self.dist(s)
+        a = d.sample()
+        return a, d.log_prob(a).sum(-1), self.value(s)
+
+
+class RND(nn.Module):
+    """Random Network Distillation: a fixed random target f(s; phi) and a predictor
+    f_hat(s; phi_hat), both R^76 -> R^k. Eq. (3): r_i = ||f_hat(s) - f(s)||^2 is large on states
+    unlike those f_hat was trained on, i.e. on novel states."""
+
+    def __init__(self, hidden=64, k=64):
+        super().__init__()
+        self.f = mlp([OBS_DIM, hidden, hidden, k], act=nn.LeakyReLU, out_gain=math.sqrt(2))
+        self.f_hat = mlp([OBS_DIM, hidden, hidden, k], act=nn.LeakyReLU, out_gain=math.sqrt(2))
+        self.f.requires_grad_(False)  # phi stays as initialised, throughout training
+
+    def r_i(self, s):
+        """Eq. (3), one value per state."""
+        return (self.f_hat(s) - self.f(s)).pow(2).sum(-1)
+
+
+def gae(r, v, v_next, terminated, done, gamma, lam):
+    """Advantages A_t and returns A_t + V(s_t) by generalised advantage estimation.
+
+    r, v (T, N): rewards and V(s_t); v_next (T, N): V(s_{t+1}), where s_{t+1} is the final obs
+    of an episode that ended at t; terminated, done (T, N) booleans (done = terminated or
+    truncated). A terminated episode has no future (no bootstrap); a truncated one was cut
+    by MaxStep, so its future is bootstrapped from V(final obs). The recursion stops at any end.
+    Eq. (4) of the paper (its discount is called beta there) is the lam = 1 case:
+    A_t = sum_{t' >= t} gamma^(t'-t) r_t' - V(s_t), bootstrapped at the horizon.
+    """
+    adv, last = np.zeros_like(r), 0.0
+    for t in reversed(range(len(r))):
+        delta = r[t] + gamma * v_next[t] * (1.0 - terminated[t]) - v[t]
+        last = delta + gamma * lam * (1.0 - done[t]) * last
+        adv[t] = last
+    return adv, adv + v
+
+
+def ppo_loss(logp, logp_old, adv, clip_eps):
+    """Negative of Eq. (6): L = E[min(ratio A, clip(ratio, 1-eps, 1+eps) A)], ratio = Eq. (5)."""
+    ratio = (logp - logp_old).exp()                                   # Eq. (5)
+    return -torch.min(ratio * adv, ratio.clamp(1 - clip_eps, 1 + clip_eps) * adv).mean()
+
+
+# =============================================================================================
+# Algorithm 1 -- RND-PPO (and the PPO baseline: the same loop with beta = 0, no predictor)
+# =============================================================================================
+
+def make_networks(cfg, device="cpu"):
+    """The actor-critic (theta) and RND's f (phi) and f_hat (phi_hat), seeded by cfg.seed."""
+    torch.manual_seed(cfg.seed)
+    return (ActorCritic(cfg.hidden, cfg.layers).to(device),
+            RND(cfg.rnd_hidden, cfg.rnd_k).to(device))
+
+
+def validate(cfg):
+    """Refuse settings that cannot train, before anything starts, naming the valid choices."""
+    problems = []
+    if cfg.scene not in SCENES:
+        problems.append(f"unknown scene {cfg.scene!r}; valid scenes: {', '.join(SCENES)}")
+    if cfg.algo not in ("rnd_ppo", "ppo"):
+        problems.append(f"unknown algo {cfg.algo!r}; valid: rnd_ppo, ppo")
+    if cfg.device not in ("auto", "cpu", "cuda"):
+        problems.append(f"unknown device {cfg.device!r}; valid: auto, cpu, cuda")
+    elif cfg.device == "cuda" and not torch.cuda.is_available():
+        problems.append("device cuda was asked for, but torch sees no CUDA device")
+    for name in ("total_timesteps", "num_envs", "num_steps", "epochs", "batch_size", "hidden",
+                 "layers", "rnd_hidden", "rnd_k", "torch_threads"):
+        if getattr(cfg, name) < 1:
+            problems.append(f"{name} must be at least 1, got {getattr(cfg, name)}")
+    for name in ("n_pre", "warmup_steps", "alpha", "beta", "lr", "rnd_lr", "ent_coef",
+                 "vf_coef", "max_grad_norm", "clip_eps"):
+        if not getattr(cfg, name) >= 0:
+            problems.append(f"{name} must be >= 0, got {getattr(cfg, name)}")
+    for name in ("gamma", "gae_lambda"):
+        if not 0 <= getattr(cfg, name) <= 1:
+            problems.append(f"{name} must lie in [0, 1], got {getattr(cfg, name)}")
+    if cfg.batch_size > cfg.num_envs * cfg.num_steps:
+        problems.append(f"batch_size {cfg.batch_size} is larger than the rollout T_m "
+                        f"(num_envs x num_steps = {cfg.num_envs * cfg.num_steps})")
+    if problems:
+        raise ValueError("invalid settings:\n  " + "\n  ".join(problems))
+    return cfg
+
+
+METRICS = ("global_step", "wall_s", "sps", "return_mean", "ep_len_mean", "success_rate",
+           "episodes", "r_i_mean", "policy_loss", "value_loss", "rnd_loss", "entropy",
+           "approx_kl", "lr")
+EPISODE_WINDOW = 100      # metrics average the last 100 finished episodes
+
+
+def train(cfg, resume=None, quiet=False):
+    """Algorithm 1. Trains `cfg.algo` on `cfg.scene`; writes metrics.csv, config.json, model.pt
+    and curves.png in the run directory, which it returns. `resume` is a model.pt to continue.
+
+    Ctrl-C finishes the current iteration, saves everything and returns; a NaN or inf in a loss
+    raises FloatingPointError naming it, leaving the last good model.pt in place.
+    """
+    validate(cfg)
+    torch.set_num_threads(cfg.torch_threads)
+    device = torch.device("cuda" if cfg.device == "cuda" or (
+        cfg.device == "auto" and torch.cuda.is_available()) else "cpu")
+    out = cfg.out or os.path.join("runs", f"{cfg.scene}__{cfg.algo}__s{cfg.seed}")
+    os.makedirs(out, exist_ok=True)
+    write_atomic(os.path.join(out, "config.json"),
+                 lambda f: f.write(json.dumps(dataclasses.asdict(cfg), indent=2).encode()))
+    rnd_on = cfg.algo == "rnd_ppo"
+    beta = cfg.beta if rnd_on else 0.0   # the PPO baseline: no intrinsic reward
+    T, N = cfg.num_steps, cfg.num_envs
+    rng = np.random.default_rng(cfg.seed)
+    arena = AGVArena(cfg.scene, N, seed=cfg.seed)
+    obs, _ = arena.reset()
+
+    # Lines 1-3: initialise theta (policy and critic), phi (f, fixed) and phi_hat (f_hat).
+    agent, rnd = make_networks(cfg, device)
+    opt = torch.optim.Adam(agent.parameters(), lr=cfg.lr, eps=1e-5)
+    rnd_opt = torch.optim.Adam(rnd.f_hat.parameters(), lr=cfg.rnd_lr)
+    obs_rms = RunningMeanStd(OBS_DIM)
+    r_e_norm, r_i_norm = RewardNormaliser(N, cfg.gamma), RewardNormaliser(N, cfg.gamma)
+    parts = dict(agent=agent, rnd=rnd, opt=opt, rnd_opt=rnd_opt, obs_rms=obs_rms,
+                 r_e_norm=r_e_norm, r_i_norm=r_i_norm)       # everything a checkpoint holds
+    run = {"global_step": 0, "wall_s": 0.0, "episodes": []}   # episodes: [return, length, hit]
+    t0, wall0, step0 = time.perf_counter(), 0.0, 0
+    if resume is not None:
+        ckpt = load_checkpoint(resume, device)
+        for name, part in parts.items():
+            part.load_state_dict(ckpt[name])
+        rng.bit_generator.state, arena.rng.bit_generator.state = ckpt["rng"], ckpt["arena_rng"]
+        torch.set_rng_state(ckpt["torch_rng"])
+        run = {k: ckpt[k] for k in run}
+        wall0, step0 = run["wall_s"], run["global_step"]
+    else:  # warm the observation statistics up with a random policy (RND's recipe)
+        for _ in range(-(-cfg.warmup_steps // N)):
+            obs, *_ = arena.step(rng.uniform(-1, 1, (N, 2)))
+            obs_rms.update(obs)
+            run["global_step"] += N
+        obs, _ = arena.reset()
+    metrics_path = os.path.join(out, "metrics.csv")
+    rows = [r for r in read_metrics(metrics_path) if r["global_step"] <= run["global_step"]] \
+        if resume is not None else []
+    iteration = 0
+
+    def s_norm(x):  # the observation every network sees
+        return torch.as_tensor(obs_rms.normalise(x), device=device)
+
+    with deferred_interrupt() as stop:
+        while run["global_step"] < cfg.total_timesteps and not stop["now"]:
+            lr = cfg.lr * (1.0 - run["global_step"] / cfg.total_timesteps)   # linear decay
+            opt.param_groups[0]["lr"] = lr
+
+            # Line 5: collect T_m = {s_t, s_t+1, a_t, r_e_t} by running pi_theta for T decisions
+            s = np.zeros((T, N, OBS_DIM), np.float32)
+            s_next = np.zeros((T, N, OBS_DIM), np.float32)      # raw s_t+1 (final obs at an end)
+            a, logp, v, v_final, r_e = (np.zeros((T, N, 2), np.float32), *np.zeros((4, T, N)))
+            term, done = np.zeros((T, N), bool), np.zeros((T, N), bool)
+            for t in range(T):
+                st = s_norm(obs)
+                with torch.no_grad():
+                    at, logp_t, v_t = agent.act(st)
+                s[t], a[t] = st.cpu().numpy(), at.cpu().numpy()
+                logp[t], v[t] = logp_t.cpu().numpy(), v_t.cpu().numpy()
+                obs, r_e[t], term[t], trunc, info = arena.step(a[t])  # the env clips a to [-1, 1]
+                s_next[t], done[t] = info["final_obs"], term[t] | trunc
+                if trunc.any():   # cut by MaxStep: the future is bootstrapped from V(final obs)
+                    with torch.no_grad():
+                        v_final[t, trunc] = agent.value(s_norm(s_next[t, trunc])).cpu().numpy()
+                for i in np.flatnonzero(info["_episode"]):
+                    run["episodes"].append([float(info["episode"]["r"][i]),
+                                            int(info["episode"]["l"][i]), bool(term[t, i])])
+            run["episodes"] = run["episodes"][-EPISODE_WINDOW:]
+            with torch.no_grad():
+                v_last = agent.value(s_norm(obs)).cpu().numpy()
+
+            # Line 6: update the observation normalisation parameters with T_m
+            obs_rms.update(s_next)
+
+            # Lines 7-12: intrinsic reward r_i of Eq. (3) on s_t+1, and N_pre Adam steps of f_hat
+            # on the distillation loss. Lines 8-9 sample a_t ~ pi and s_t+1 ~ p: those samples are
+            # T_m's, already collected on line 5. r_i is the novelty the agent met while collecting.
+            rnd_loss, r_i = float("nan"), np.zeros((T, N))
+            if rnd_on:
+                s1 = s_norm(s_next.reshape(T * N, OBS_DIM))
+                with torch.no_grad():
+                    r_i = rnd.r_i(s1).reshape(T, N).cpu().numpy()
+                for _ in range(cfg.n_pre):
+                    mb = torch.as_tensor(rng.choice(T * N, cfg.batch_size, replace=False))
+                    loss = rnd.r_i(s1[mb]).mean()
+                    rnd_loss = check_finite("RND loss", loss.item(), run["global_step"])
+                    rnd_opt.zero_grad()
+                    loss.backward()
+                    rnd_opt.step()
+
+            # Lines 13-14: normalise r_i and r_e by the running std of their discounted returns
+            r_i_hat = r_i_norm(r_i) if rnd_on else r_i
+            r_e_hat = r_e_norm(r_e)
+            # Line 15: total reward
+            r = cfg.alpha * r_e_hat + beta * r_i_hat
+            # Line 16: advantages with the value (GAE; Eq. (4) is its lambda = 1 case)
+            v_next = np.where(done, v_final, np.concatenate([v[1:], v_last[None]]))
+            adv, ret = gae(r, v, v_next, term, done, cfg.gamma, cfg.gae_lambda)
+
+            # Lines 17-20: E epochs of minibatches of B, maximising Eq. (6) with Adam
+            b = {k: torch.as_tensor(x.reshape(T * N, *x.shape[2:]), dtype=torch.float32,
+                                    device=device)
+                 for k, x in dict(s=s, a=a, logp=logp, adv=adv, ret=ret).items()}
+            for _ in range(cfg.epochs):
+                for mb in torch.as_tensor(rng.permutation(T * N)).split(cfg.batch_size):
+                    dist = agent.dist(b["s"][mb])
+                    logp_new = dist.log_prob(b["a"][mb]).sum(-1)
+                    adv_mb = b["adv"][mb]
+                    adv_mb = (adv_mb - adv_mb.mean()) / (adv_mb.std() + 1e-8)
+                    policy_loss = ppo_loss(logp_new, b["logp"][mb], adv_mb, cfg.clip_eps)
+                    value_loss = 0.5 * (agent.value(b["s"][mb]) - b["ret"][mb]).pow(2).mean()
+                    entropy = dist.entropy().sum(-1).mean()
+                    loss = policy_loss + cfg.vf_coef * value_loss - cfg.ent_coef * entropy
+                    for name, x in (("policy loss", policy_loss), ("value loss", value_loss)):
+                        check_finite(name, x.item(), run["global_step"])   # before any step
+                    opt.zero_grad()
+                    loss.backward()
+                    nn.utils.clip_grad_norm_(agent.parameters(), cfg.max_grad_norm)
+                    opt.step()
+                with torch.no_grad():   # http://joschu.net/blog/kl-approx.html
+                    log_ratio = logp_new - b["logp"][mb]
+                    approx_kl = ((log_ratio.exp() - 1) - log_ratio).mean().item()
+
+            # Bookkeeping: a metrics row, a progress line and a checkpoint for every iteration
+            run["global_step"] += T * N
+            elapsed = time.perf_counter() - t0
+            run["wall_s"] = wall0 + elapsed
+            ep = np.array(run["episodes"], dtype=float).reshape(-1, 3)
+            rows.append(dict(
+                global_step=run["global_step"], wall_s=run["wall_s"],
+                sps=(run["global_step"] - step0) / elapsed,
+                return_mean=ep[:, 0].mean() if len(ep) else float("nan"),
+                ep_len_mean=ep[:, 1].mean() if len(ep) else float("nan"),
+                success_rate=ep[:, 2].mean() if len(ep) else float("nan"), episodes=len(ep),
+                r_i_mean=float(r_i.mean()), policy_loss=policy_loss.item(),
+                value_loss=value_loss.item(), rnd_loss=rnd_loss, entropy=entropy.item(),
+                approx_kl=approx_kl, lr=lr))
+            write_metrics(metrics_path, rows)
+            save_checkpoint(os.path.join(out, "model.pt"), cfg, run, parts, rng, arena)
+            iteration += 1
+            if not quiet and (iteration % 2 == 0 or run["global_step"] >= cfg.total_timesteps):
+                print(progress_line(rows[-1], cfg.total_timesteps), flush=True)
+    plot_curves(rows, os.path.join(out, "curves.png"), f"{cfg.scene}, {cfg.algo}, seed {cfg.seed}")
+    return out
+
+
+# =============================================================================================
+# Run outputs: checkpoints, metrics, curves, interrupts
+# =============================================================================================
+
+def write_atomic(path, write):
+    """Write a file through `write(f)` into a temporary file, then rename it over `path`: a
+    crash mid-write leaves the previous complete file."""
+    tmp = f"{path}.tmp"
+    with open(tmp, "wb") as f:
+        write(f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def save_checkpoint(path, cfg, run, parts, rng, arena):
+    """model.pt: only tensors, numbers, strings, lists and dicts (loadable with weights_only)."""
+    ckpt = {name: part.state_dict() for name, part in parts.items()}
+    ckpt.update(run, config=dataclasses.asdict(cfg), scene=dataclasses.asdict(arena.scene),
+                rng=rng.bit_generator.state,
+                arena_rng=arena.rng.bit_generator.state, torch_rng=torch.get_rng_state())
+    write_atomic(path, lambda f: torch.save(ckpt, f))
+
+
+def load_checkpoint(path, device="cpu"):
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"no checkpoint at {path!r} (expected a run's model.pt)")
+    return torch.load(path, map_location=device, weights_only=True)
+
+
+def load_policy(path):
+    """The trained agent of a model.pt: (config, actor-critic, observation normaliser)."""
+    ckpt = load_checkpoint(path)
+    cfg = Config(**ckpt["config"])
+    agent, _ = make_networks(cfg)
+    agent.load_state_dict(ckpt["agent"])
+    obs_rms = RunningMeanStd(OBS_DIM)
+    obs_rms.load_state_dict(ckpt["obs_rms"])
+    return cfg, scene_from_dict(ckpt["scene"]), agent, obs_rms
+
+
+def scene_from_dict(d):
+    """A Scene from dataclasses.asdict(scene): the checkpoint keeps the layout it trained on."""
+    as_tuples = lambda x: tuple(map(as_tuples, x)) if isinstance(x, (list, tuple)) else x
+    return Scene(**{k: as_tuples(v) for k, v in d.items()})
+
+
+def write_metrics(path, rows):
+    lines = [",".join(METRICS)] + [",".join(f"{row[k]:.6g}" for k in METRICS) for row in rows]
+    write_atomic(path, lambda f: f.write(("\n".join(lines) + "\n").encode()))
+
+
+def read_metrics(path):
+    """metrics.csv as a list of dicts of floats ([] if there is no such file)."""
+    if not os.path.isfile(path):
+        return []
+    with open(path) as f:
+        header, *lines = f.read().split()
+    names = header.split(",")
+    return [dict(zip(names, map(float, line.split(",")))) for line in lines]
+
+
+def check_finite(name, value, step):
+    if not math.isfinite(value):
+        raise FloatingPointError(f"{name} is {value} at step {step:,}; training stopped. "
+                                 "model.pt holds the last good iteration.")
+    return value
+
+
+@contextlib.contextmanager
+def deferred_interrupt():
+    """Inside, a first Ctrl-C only sets flag["now"], so that training finishes its iteration,
+    saves and returns; a second Ctrl-C aborts at once."""
+    flag = {"now": False}
+
+    def handler(signum, frame):
+        if flag["now"]:
+            raise KeyboardInterrupt
+        flag["now"] = True
+        print("\ninterrupted: finishing this iteration and saving (Ctrl-C again aborts)",
+              flush=True)
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield flag
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def progress_line(row, total):
+    eta = max(total - row["global_step"], 0) / max(row["sps"], 1e-9)
+    line = f"step {row['global_step']:>10,.0f}/{total:,} | {row['sps']:6,.0f} SPS | "
+    if row["episodes"] == 0:
+        return line + f"no episode finished yet | ETA {eta:4.0f} s"
+    return line + (f"return {row['return_mean']:6.2f} | ep len {row['ep_len_mean']:6.0f} | "
+                   f"success {row['success_rate']:4.0%} | ETA {eta:4.0f} s")
+
+
+def plot_curves(rows, path, title):
+    """curves.png: environment cumulative reward and episode length against steps, as the
+    paper's Figs. 3, 4, 7 and 8 (means over the last 100 finished episodes)."""
+    plt = pyplot()
+    fig, (ax_r, ax_l) = plt.subplots(1, 2, figsize=(10, 3.6))
+    steps = np.array([r["global_step"] for r in rows])
+    for ax, key, label in ((ax_r, "return_mean", "environment cumulative reward"),
+                           (ax_l, "ep_len_mean", "episode length (decisions)")):
+        ax.plot(steps, [r[key] for r in rows], color="tab:blue")
+        ax.set(xlabel="steps (decisions)", ylabel=label)
+        ax.grid(alpha=0.3)
+    ax_r.axhline(4.8, color="0.5", ls=":", lw=1, label="4.8, the paper's 'solved'")
+    ax_r.legend(loc="lower right", fontsize=8)
+    fig.suptitle(f"{title} (mean of the last {EPISODE_WINDOW} episodes)", fontsize=10)
+    fig.tight_layout()
+    write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=110))
+    plt.close(fig)
+
+
+def pyplot():
+    """matplotlib's pyplot on the headless Agg backend."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+# =============================================================================================
+# Evaluation: the deterministic policy (the paper's Figs. 5-6 when rendered)
+# =============================================================================================
+
+def evaluate(model_path, episodes=100, render=None, seed=0):
+    """Runs the mean action of a trained policy for `episodes` episodes (one per env copy) with
+    the saved observation normalisation. Returns success rate, mean steps to the target of the
+    successful episodes, and the trajectories; `render` is a PNG path for a top view of them."""
+    cfg, scene, agent, obs_rms = load_policy(model_path)
+    arena = AGVArena(scene, episodes, seed=seed)
+    obs, _ = arena.reset()
+    paths, running = [[p] for p in arena.positions], np.ones(episodes, bool)
+    success, length = np.zeros(episodes, bool), np.zeros(episodes, int)
+    while running.any():
+        with torch.no_grad():
+            mean = agent.actor(torch.as_tensor(obs_rms.normalise(obs))).numpy()
+        obs, _, term, trunc, info = arena.step(mean)
+        final = info["final_obs"]
+        for i in np.flatnonzero(running):
+            paths[i].append(final[i, [0, 2]])
+        ended = running & (term | trunc)
+        success[ended], length[ended] = term[ended], info["episode"]["l"][ended]
+        running &= ~ended
+    result = dict(success_rate=float(success.mean()),
+                  mean_steps=float(length[success].mean()) if success.any() else float("nan"),
+                  paths=[np.array(p) for p in paths], success=success, scene=scene)
+    if render:
+        plot_trajectories(result, render, f"{cfg.scene}, {cfg.algo}: {episodes} episodes, "
+                                          f"success {result['success_rate']:.0%}")
+    return result
+
+
+def plot_trajectories(result, path, title):
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(5.2, 5.6))
+    draw_scene(ax, result["scene"])
+    for p, ok in zip(result["paths"], result["success"]):
+        ax.plot(p[:, 0], p[:, 1], lw=0.8, alpha=0.6, color="tab:green" if ok else "tab:purple")
+    ax.plot([], [], color="tab:green", label="reached the target")
+    ax.plot([], [], color="tab:purple", label="truncated at MaxStep")
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2, fontsize=7)
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=110))
+    plt.close(fig)
+
+
+# =============================================================================================
 # Benchmark and figures
 # =============================================================================================
 
@@ -359,9 +925,7 @@ def draw_scene(ax, scene, target=None):
 
 def plot_scenes(out_dir="figures", seed=0):
     """figures/scene_<name>.png for every scene in SCENES: the layout and the 17 rays at start."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     os.makedirs(out_dir, exist_ok=True)
     paths = []
     for scene in SCENES.values():
@@ -393,26 +957,73 @@ def plot_scenes(out_dir="figures", seed=0):
 # Command line
 # =============================================================================================
 
-def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--scene", default="simple_static",
-                        help=f"warehouse layout; one of {', '.join(SCENES)}")
+def build_parser():
+    parser = argparse.ArgumentParser(
+        description="Train RND-PPO (or the PPO baseline) on an AGV warehouse scene, evaluate a "
+                    "trained model, or benchmark the arena. " + __doc__.split("\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    for field in dataclasses.fields(Config):   # one flag per Config field; only given ones
+        help = field.metadata["help"]               # are set, so --resume can tell them apart
+        if field.name == "scene":
+            help += f" ({', '.join(SCENES)})"
+        parser.add_argument("--" + field.name.replace("_", "-"), dest=field.name,
+                            type={"int": int, "float": float, "str": str}[field.type],
+                            default=argparse.SUPPRESS, help=f"{help} (default: {field.default})")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    parser.add_argument("--resume", metavar="MODEL_PT",
+                        help="continue the run saved in this model.pt (its settings are kept; "
+                             "--total-timesteps may extend it)")
+    parser.add_argument("--eval", metavar="MODEL_PT", help="evaluate this model.pt instead of "
+                        "training: the deterministic (mean) policy")
+    parser.add_argument("--episodes", type=int, default=100,
+                        help="episodes for --eval (default: 100)")
+    parser.add_argument("--render", action="store_true",
+                        help="with --eval: save a top view of the trajectories next to model.pt")
     parser.add_argument("--benchmark", action="store_true",
-                        help="print env steps per second at 1, 16 and 64 envs, then exit")
+                        help="print env and training steps per second, then exit")
     parser.add_argument("--plot-scenes", action="store_true",
                         help="write figures/scene_<name>.png for every scene, then exit")
+    return parser
+
+
+def main(argv=None):
+    parser = build_parser()
     args = parser.parse_args(argv)
-    if args.scene not in SCENES:
-        parser.error(f"unknown scene {args.scene!r}; valid scenes: {', '.join(SCENES)}")
-    if args.plot_scenes:
-        for path in plot_scenes():
-            print("wrote", path)
-    elif args.benchmark:
-        print(f"machine: {os.cpu_count()} cores; scene {args.scene}; random actions")
-        for n in (1, 16, 64):
-            print(f"  env  num_envs={n:3d}: {benchmark_env(args.scene, n):9,.0f} env-steps/s")
+    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config) if f.name in args}
+    try:
+        if args.plot_scenes:
+            for path in plot_scenes():
+                print("wrote", path)
+        elif args.benchmark:
+            benchmark(Config(**given))
+        elif args.eval:
+            if args.episodes < 1:
+                raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
+            render = os.path.join(os.path.dirname(args.eval), "trajectories.png") \
+                if args.render else None
+            result = evaluate(args.eval, args.episodes, render)
+            print(f"{args.eval}: success rate {result['success_rate']:.0%} over {args.episodes}"
+                  f" episodes, mean steps to the target {result['mean_steps']:.1f}")
+            if render:
+                print("wrote", render)
+        else:
+            if args.resume:   # the saved settings, but for how long and where to run
+                fixed = set(given) - {"total_timesteps", "device", "torch_threads"}
+                if fixed:
+                    raise ValueError(f"--resume keeps the run's settings; drop {sorted(fixed)}")
+                saved = load_checkpoint(args.resume)["config"]
+                cfg = Config(**{**saved, **given, "out": os.path.dirname(args.resume)})
+            else:
+                cfg = Config(**given)
+            out = train(cfg, resume=args.resume, quiet=args.quiet)
+            print(f"run saved in {out}/ (metrics.csv, model.pt, curves.png)")
+    except (ValueError, FileNotFoundError) as e:
+        parser.error(str(e))
+    except FloatingPointError as e:
+        print(f"error: {e}", file=os.sys.stderr)
+        return 1
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -396,3 +396,253 @@ def test_scene_pictures_are_written(tmp_path):
 
 def test_benchmark_counts_env_steps():
     assert agv.benchmark_env("simple_static", 4, decisions=10) > 0
+
+
+# =============================================================================================
+# The learner: Section III and Algorithm 1
+# =============================================================================================
+import signal
+import subprocess
+import sys
+import time
+
+import torch
+
+TINY = dict(num_envs=4, num_steps=32, batch_size=64, warmup_steps=64, hidden=32, rnd_hidden=16,
+            rnd_k=8)
+
+
+def tiny_config(tmp_path, **kw):
+    return agv.Config(**{**TINY, "total_timesteps": 4 * 32 * 3, "out": str(tmp_path), **kw})
+
+
+def test_gae_matches_a_plain_loop_and_known_numbers():
+    # known numbers, one env, gamma 0.5, lambda 1, V = 0: A_t = r_t + 0.5 A_t+1 (+ bootstrap)
+    r, v, zero = np.ones((3, 1)), np.zeros((3, 1)), np.zeros((3, 1), bool)
+    end = np.array([[False], [False], [True]])
+    v_next = np.array([[0.0], [0.0], [10.0]])
+    adv, ret = agv.gae(r, v, v_next, zero, end, 0.5, 1.0)           # truncated: bootstrap 10
+    np.testing.assert_allclose(adv[:, 0], [3.0, 4.0, 6.0])
+    adv, _ = agv.gae(r, v, v_next, end, end, 0.5, 1.0)             # terminated: no future
+    np.testing.assert_allclose(adv[:, 0], [1.75, 1.5, 1.0])
+    # random numbers against the textbook double sum, episode ends included
+    rng = np.random.default_rng(0)
+    T, N, g, lam = 7, 3, 0.9, 0.8
+    r, v, v_next = rng.normal(size=(3, T, N))
+    term = rng.random((T, N)) < 0.2
+    done = term | (rng.random((T, N)) < 0.2)
+    adv, ret = agv.gae(r, v, v_next, term, done, g, lam)
+    for n in range(N):
+        for t in range(T):
+            total, k = 0.0, t
+            while True:
+                delta = r[k, n] + g * v_next[k, n] * (1 - term[k, n]) - v[k, n]
+                total += (g * lam) ** (k - t) * delta
+                if done[k, n] or k == T - 1:
+                    break
+                k += 1
+            assert adv[t, n] == pytest.approx(total)
+    np.testing.assert_allclose(ret, adv + v)
+
+
+def test_clipped_loss_by_hand():
+    ratios = torch.tensor([1.5, 0.5, 1.1])
+    adv = torch.tensor([1.0, -1.0, 2.0])
+    logp_old = torch.tensor([-1.0, -2.0, -0.5])
+    # by hand, eps 0.2: min(1.5, 1.2) * 1 = 1.2; min(-0.5, -0.8) = -0.8; min(2.2, 2.2) = 2.2
+    loss = agv.ppo_loss(logp_old + ratios.log(), logp_old, adv, 0.2)
+    assert loss.item() == pytest.approx(-(1.2 - 0.8 + 2.2) / 3, rel=1e-6)
+
+
+def test_rnd_reward_falls_on_a_repeated_observation_and_stays_high_on_unseen_ones():
+    torch.manual_seed(0)
+    rnd = agv.RND()
+    opt = torch.optim.Adam(rnd.f_hat.parameters(), lr=1e-3)
+    seen, unseen = torch.randn(64, agv.OBS_DIM), torch.randn(64, agv.OBS_DIM) + 3.0
+    before = rnd.r_i(seen).mean().item()
+    f_before = [p.clone() for p in rnd.f.parameters()]
+    for _ in range(200):
+        loss = rnd.r_i(seen).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    after = rnd.r_i(seen).mean().item()
+    assert after < 0.1 * before
+    assert rnd.r_i(unseen).mean().item() > 5 * after
+    assert all(torch.equal(a, b) for a, b in zip(f_before, rnd.f.parameters()))
+
+
+def test_normaliser_matches_numpy():
+    rng = np.random.default_rng(0)
+    batches = [rng.normal(3.0, 2.0, size=(n, 5)) for n in (10, 1, 37, 200)]
+    rms = agv.RunningMeanStd(5)
+    for b in batches:
+        rms.update(b)
+    allx = np.concatenate(batches)
+    np.testing.assert_allclose(rms.mean, allx.mean(0), rtol=1e-6)
+    np.testing.assert_allclose(rms.var, allx.var(0), rtol=1e-4)
+    z = rms.normalise(allx)
+    assert z.dtype == np.float32 and np.abs(z).max() <= agv.OBS_CLIP
+    np.testing.assert_allclose(z.mean(0), 0.0, atol=1e-3)
+
+
+def test_reward_normaliser_divides_by_the_std_of_discounted_returns():
+    rng = np.random.default_rng(1)
+    r = rng.normal(size=(50, 3))
+    norm = agv.RewardNormaliser(3, gamma=0.9)
+    out = norm(r)
+    ret, returns = np.zeros(3), []
+    for row in r:
+        ret = 0.9 * ret + row
+        returns.append(ret)
+    np.testing.assert_allclose(out, r / np.std(returns), rtol=1e-3)
+
+
+def test_policy_samples_are_stored_unclipped():
+    agent = agv.ActorCritic(hidden=16)
+    with torch.no_grad():
+        agent.log_std.fill_(1.0)         # wide noise: many samples fall outside [-1, 1]
+        a, logp, _ = agent.act(torch.zeros(500, agv.OBS_DIM))
+        expected = agent.dist(torch.zeros(500, agv.OBS_DIM)).log_prob(a).sum(-1)
+    assert (a.abs() > 1).any()
+    torch.testing.assert_close(logp, expected)
+
+
+def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
+    cfg = tiny_config(tmp_path, total_timesteps=4 * 32 * 2)
+    out = agv.train(cfg, quiet=True)
+    ckpt = torch.load(os.path.join(out, "model.pt"), weights_only=True)
+    assert ckpt["global_step"] == 64 + 2 * 128 and ckpt["obs_rms"]["count"] > 64
+    cfg2, scene, agent, obs_rms = agv.load_policy(os.path.join(out, "model.pt"))
+    assert cfg2 == cfg and scene == agv.SCENES[cfg.scene]
+    ref = agv.ActorCritic(cfg.hidden, cfg.layers)
+    ref.load_state_dict(ckpt["agent"])
+    obs = agv.AGVArena(cfg.scene, 8, seed=3).reset()[0]
+    np.testing.assert_array_equal(obs_rms.mean, ckpt["obs_rms"]["mean"].numpy())
+    with torch.no_grad():
+        x = torch.as_tensor(obs_rms.normalise(obs))
+        assert torch.equal(agent.actor(x), ref.actor(x))
+    e1, e2 = (agv.evaluate(os.path.join(out, "model.pt"), episodes=3) for _ in range(2))
+    for p1, p2 in zip(e1["paths"], e2["paths"]):
+        np.testing.assert_array_equal(p1, p2)
+
+
+def test_resume_continues_the_step_count_optimiser_and_normalisers(tmp_path):
+    cfg = tiny_config(tmp_path, total_timesteps=64 + 2 * 128)
+    out = agv.train(cfg, quiet=True)
+    first = torch.load(os.path.join(out, "model.pt"), weights_only=True)
+    agv.train(agv.Config(**{**dataclasses_asdict(cfg), "total_timesteps": 64 + 4 * 128}),
+              resume=os.path.join(out, "model.pt"), quiet=True)
+    second = torch.load(os.path.join(out, "model.pt"), weights_only=True)
+    rows = agv.read_metrics(os.path.join(out, "metrics.csv"))
+    assert [r["global_step"] for r in rows] == [64 + k * 128 for k in range(1, 5)]
+    assert second["global_step"] == 64 + 4 * 128
+    adam_steps = lambda c: next(iter(c["opt"]["state"].values()))["step"].item()
+    assert adam_steps(second) == adam_steps(first) + 2 * cfg.epochs * 2   # 2 minibatches/epoch
+    assert second["obs_rms"]["count"] == pytest.approx(first["obs_rms"]["count"] + 2 * 128)
+
+
+def dataclasses_asdict(cfg):
+    import dataclasses
+    return dataclasses.asdict(cfg)
+
+
+def test_ppo_leaves_the_predictor_untouched_and_rnd_ppo_never_trains_f(tmp_path):
+    fresh_agent, fresh_rnd = agv.make_networks(tiny_config(tmp_path))
+    for algo in ("ppo", "rnd_ppo"):
+        out = agv.train(tiny_config(tmp_path / algo, algo=algo), quiet=True)
+        rnd = torch.load(os.path.join(out, "model.pt"), weights_only=True)["rnd"]
+        for name, p in fresh_rnd.state_dict().items():
+            same = torch.equal(p, rnd[name])
+            if name.startswith("f."):
+                assert same, f"{algo} changed the fixed target network f ({name})"
+            elif algo == "ppo":
+                assert same, f"ppo trained the predictor ({name})"
+        if algo == "rnd_ppo":
+            assert any(not torch.equal(p, rnd[n]) for n, p in fresh_rnd.state_dict().items()
+                       if n.startswith("f_hat."))
+
+
+def test_short_training_beats_a_random_policy(tmp_path, monkeypatch):
+    # A small open room: the target is 7 m away in a straight line, MaxStep 200.
+    room = agv.Scene("room", 10.0, (-2.5, -2.5), ((2.5, 2.5),), (), 200, 10.0)
+    monkeypatch.setitem(agv.SCENES, "room", room)
+    arena, rng = agv.AGVArena(room, 32, seed=0), np.random.default_rng(0)
+    arena.reset()
+    random_returns = []
+    while len(random_returns) < 64:
+        *_, info = arena.step(rng.uniform(-1, 1, (32, 2)))
+        random_returns += list(info["episode"]["r"][info["_episode"]])
+    cfg = agv.Config(scene="room", num_envs=16, total_timesteps=40_000, out=str(tmp_path))
+    out = agv.train(cfg, quiet=True)
+    rows = agv.read_metrics(os.path.join(out, "metrics.csv"))
+    assert rows[-1]["return_mean"] > np.mean(random_returns) + 1.0
+    result = agv.evaluate(os.path.join(out, "model.pt"), episodes=16)
+    assert result["success_rate"] >= 0.9
+
+
+def test_a_nan_loss_stops_training_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
+    calls = {"n": 0}
+    real = agv.ppo_loss
+
+    def poisoned(*args):
+        calls["n"] += 1
+        loss = real(*args)
+        return loss * float("nan") if calls["n"] > 6 else loss   # 6 = one iteration's steps
+
+    monkeypatch.setattr(agv, "ppo_loss", poisoned)
+    with pytest.raises(FloatingPointError, match="policy loss is nan"):
+        agv.train(tiny_config(tmp_path, total_timesteps=10_000), quiet=True)
+    ckpt = torch.load(tmp_path / "model.pt", weights_only=True)
+    assert ckpt["global_step"] == 64 + 128
+    assert all(torch.isfinite(p).all() for p in ckpt["agent"].values())
+
+
+def test_atomic_write_keeps_the_previous_file_on_a_crash(tmp_path):
+    path = tmp_path / "f.bin"
+    agv.write_atomic(path, lambda f: f.write(b"complete"))
+
+    def crash(f):
+        f.write(b"half")
+        raise RuntimeError("crash mid-write")
+    with pytest.raises(RuntimeError):
+        agv.write_atomic(path, crash)
+    assert path.read_bytes() == b"complete"
+
+
+def test_ctrl_c_saves_everything_and_exits_cleanly(tmp_path):
+    proc = subprocess.Popen([sys.executable, "rnd_ppo_agv.py", "--out", str(tmp_path),
+                             "--total-timesteps", "10000000", "--num-envs", "4",
+                             "--num-steps", "32", "--batch-size", "64"],
+                            cwd=os.path.dirname(os.path.abspath(agv.__file__)),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.time() + 60
+    while not (tmp_path / "model.pt").exists() and time.time() < deadline:
+        time.sleep(0.2)
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGINT)
+    output, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 0, output
+    assert "interrupted" in output
+    for name in ("model.pt", "metrics.csv", "curves.png", "config.json"):
+        assert (tmp_path / name).exists(), name
+    ckpt = torch.load(tmp_path / "model.pt", weights_only=True)
+    rows = agv.read_metrics(tmp_path / "metrics.csv")
+    assert rows[-1]["global_step"] == ckpt["global_step"] > 64
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--scene", "warehouse"], "valid scenes: simple_static"),
+    (["--algo", "sac"], "valid: rnd_ppo, ppo"),
+    (["--total-timesteps", "-5"], "total_timesteps must be at least 1"),
+    (["--batch-size", "4096", "--num-envs", "4", "--num-steps", "64"], "larger than the rollout"),
+    (["--gamma", "1.5"], "gamma must lie in [0, 1]"),
+    (["--device", "tpu"], "valid: auto, cpu, cuda"),
+    (["--eval", "no/such/model.pt"], "no checkpoint"),
+])
+def test_cli_refuses_bad_settings_before_training(argv, message, capsys, tmp_path):
+    with pytest.raises(SystemExit) as e:
+        agv.main(argv + ["--out", str(tmp_path / "run")])
+    assert e.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
