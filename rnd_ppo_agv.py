@@ -4,14 +4,23 @@ Re-creates "Random Network Distillation Based Deep Reinforcement Learning for AG
 Planning" (Yin, Su, Lin, Zhen, Festl, Watzenig; arXiv 2404.12594). The paper used Unity and
 ML-Agents; this file replaces them with pymunk (2-D physics), numpy (ray sensors) and torch.
 
-Reading order (search for the section titles):
-  Section II   -- the arena: scenes, shelves, pymunk physics, Eq. (2) reward, 76-float observation
-  Benchmark and figures
-  Command line
+Reading order (search for a section's title):
+  Config                 every setting of a run, each also a command-line flag
+  Section II             the arena: Scene, SCENES and the shelves, pymunk physics, Eq. (2)
+                         reward (r_e), the 76-float observation, cast_rays, AGVArena
+  Section III            RunningMeanStd and RewardNormaliser, ActorCritic (pi_theta, V), RND
+                         (f, f_hat, Eq. (3) r_i), gae (Eq. (4) generalised), ppo_loss (Eqs. 5-6)
+  Algorithm 1            train(): lines 1-20 of the pseudocode, each block marked "Line k"
+  Run outputs            checkpoints (model.pt), metrics.csv, curves.png, Ctrl-C handling
+  Evaluation             evaluate(): the deterministic policy, trajectories (Figs. 5-6)
+  Benchmark and figures  --benchmark, --plot-scenes (Fig. 1)
+  Command line           main()
 
 Run:
-  python rnd_ppo_agv.py --benchmark          # env steps per second at 1, 16 and 64 envs
-  python rnd_ppo_agv.py --plot-scenes        # figures/scene_<name>.png, the paper's Fig. 1
+  python rnd_ppo_agv.py --scene simple_static         # train RND-PPO (--algo ppo: baseline)
+  python rnd_ppo_agv.py --eval runs/simple_static__rnd_ppo__s1/model.pt --render
+  python rnd_ppo_agv.py --benchmark                   # env and training steps per second
+  python rnd_ppo_agv.py --plot-scenes                 # figures/scene_<name>.png
 """
 from __future__ import annotations
 
@@ -29,6 +38,10 @@ import pymunk
 import torch
 from torch import nn
 
+
+# =============================================================================================
+# Config
+# =============================================================================================
 
 def _setting(default, help):
     return dataclasses.field(default=default, metadata={"help": help})
@@ -62,7 +75,8 @@ class Config:
     gae_lambda: float = _setting(0.95, "GAE lambda (Eq. (4) is lambda = 1): lower trades variance "
                                  "for bias")
     lr: float = _setting(3e-4, "Adam learning rate of policy and critic, decayed linearly to 0")
-    rnd_lr: float = _setting(1e-4, "Adam learning rate of the RND predictor f_hat")
+    rnd_lr: float = _setting(1e-3, "Adam learning rate of the RND predictor f_hat: higher makes "
+                             "visited places lose their novelty sooner (ML-Agents uses 1e-4)")
     ent_coef: float = _setting(5e-3, "entropy bonus: keeps the policy's noise from collapsing "
                                "too early")
     vf_coef: float = _setting(0.5, "weight of the critic's squared error in the loss")
@@ -468,7 +482,7 @@ class ActorCritic(nn.Module):
         return self.critic(s).squeeze(-1)
 
     def dist(self, s):
-        return torch.distributions.Normal(self.actor(s), self.log_std.exp())
+        return torch.distributions.Normal(self.actor(s), self.log_std.exp(), validate_args=False)
 
     def act(self, s):
         """Sample a ~ pi(.|s); returns a, log pi(a|s), V(s) (used while collecting T_m)."""
@@ -731,8 +745,6 @@ def write_atomic(path, write):
     tmp = f"{path}.tmp"
     with open(tmp, "wb") as f:
         write(f)
-        f.flush()
-        os.fsync(f.fileno())
     os.replace(tmp, path)
 
 
@@ -829,10 +841,12 @@ def plot_curves(rows, path, title):
                            (ax_l, "ep_len_mean", "episode length (decisions)")):
         ax.plot(steps, [r[key] for r in rows], color="tab:blue")
         ax.set(xlabel="steps (decisions)", ylabel=label)
+        ax.xaxis.set_major_formatter(lambda x, _: f"{x / 1e3:g}k")
         ax.grid(alpha=0.3)
     ax_r.axhline(4.8, color="0.5", ls=":", lw=1, label="4.8, the paper's 'solved'")
     ax_r.legend(loc="lower right", fontsize=8)
-    fig.suptitle(f"{title} (mean of the last {EPISODE_WINDOW} episodes)", fontsize=10)
+    fig.suptitle(f"{title}: means over the last {EPISODE_WINDOW} finished episodes "
+                 "(fewer before the first 100)", fontsize=10)
     fig.tight_layout()
     write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=110))
     plt.close(fig)
@@ -906,6 +920,26 @@ def benchmark_env(scene, num_envs, decisions=300, seed=0):
     for a in actions:
         arena.step(a)
     return decisions * num_envs / (time.perf_counter() - start)
+
+
+def benchmark(cfg, train_steps=51_200):
+    """--benchmark: env steps/s at 1, 16 and 64 envs, then training steps/s of both algorithms
+    with the given settings (the defaults unless flags say otherwise)."""
+    import tempfile
+    import matplotlib
+    print(f"machine: {os.cpu_count()} cores; torch {torch.__version__} on {cfg.torch_threads} "
+          f"thread(s), numpy {np.__version__}, pymunk {pymunk.version}, "
+          f"matplotlib {matplotlib.__version__}")
+    for n in (1, 16, 64):
+        print(f"  env    {cfg.scene}, num_envs={n:3d}, random actions: "
+              f"{benchmark_env(cfg.scene, n):9,.0f} env-steps/s")
+    for algo in ("rnd_ppo", "ppo"):
+        with tempfile.TemporaryDirectory() as out:
+            run_cfg = dataclasses.replace(cfg, algo=algo, total_timesteps=train_steps, out=out)
+            train(run_cfg, quiet=True)
+            row = read_metrics(os.path.join(out, "metrics.csv"))[-1]
+        print(f"  train  {algo:7s} {cfg.scene}, {cfg.num_envs} envs x {cfg.num_steps} steps, "
+              f"{row['global_step']:,.0f} steps: {row['sps']:9,.0f} training steps/s")
 
 
 def draw_scene(ax, scene, target=None):
