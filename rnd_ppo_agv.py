@@ -576,6 +576,8 @@ METRICS = ("global_step", "wall_s", "sps", "return_mean", "ep_len_mean", "succes
            "episodes", "r_i_mean", "policy_loss", "value_loss", "rnd_loss", "entropy",
            "approx_kl", "lr")
 EPISODE_WINDOW = 100      # metrics average the last 100 finished episodes
+SOLVED_RETURN = 4.8       # the paper's mark: 5 - length/MaxStep, the target reached nearly always
+SNAPSHOTS = (25, 50, 75)  # percent of training at which a copy of model.pt is kept
 
 
 def train(cfg, resume=None, quiet=False):
@@ -602,8 +604,8 @@ def train(cfg, resume=None, quiet=False):
 
     # Lines 1-3: initialise theta (policy and critic), phi (f, fixed) and phi_hat (f_hat).
     agent, rnd = make_networks(cfg, device)
-    opt = torch.optim.Adam(agent.parameters(), lr=cfg.lr, eps=1e-5)
-    rnd_opt = torch.optim.Adam(rnd.f_hat.parameters(), lr=cfg.rnd_lr)
+    opt = torch.optim.Adam(agent.parameters(), lr=cfg.lr, eps=1e-5, fused=True)
+    rnd_opt = torch.optim.Adam(rnd.f_hat.parameters(), lr=cfg.rnd_lr, fused=True)
     obs_rms = RunningMeanStd(OBS_DIM)
     r_e_norm, r_i_norm = RewardNormaliser(N, cfg.gamma), RewardNormaliser(N, cfg.gamma)
     parts = dict(agent=agent, rnd=rnd, opt=opt, rnd_opt=rnd_opt, obs_rms=obs_rms,
@@ -618,7 +620,11 @@ def train(cfg, resume=None, quiet=False):
         torch.set_rng_state(ckpt["torch_rng"])
         run = {k: ckpt[k] for k in run}
         wall0, step0 = run["wall_s"], run["global_step"]
-    else:  # warm the observation statistics up with a random policy (RND's recipe)
+    else:  # a fresh run: no stale snapshots; warm the observation statistics up with a
+        # random policy (RND's recipe)
+        for pct in SNAPSHOTS:
+            with contextlib.suppress(FileNotFoundError):
+                os.remove(os.path.join(out, f"model_{pct}pct.pt"))
         for _ in range(-(-cfg.warmup_steps // N)):
             obs, *_ = arena.step(rng.uniform(-1, 1, (N, 2)))
             obs_rms.update(obs)
@@ -644,20 +650,20 @@ def train(cfg, resume=None, quiet=False):
             term, done = np.zeros((T, N), bool), np.zeros((T, N), bool)
             for t in range(T):
                 st = s_norm(obs)
-                with torch.no_grad():
+                with torch.inference_mode():
                     at, logp_t, v_t = agent.act(st)
                 s[t], a[t] = st.cpu().numpy(), at.cpu().numpy()
                 logp[t], v[t] = logp_t.cpu().numpy(), v_t.cpu().numpy()
                 obs, r_e[t], term[t], trunc, info = arena.step(a[t])  # the env clips a to [-1, 1]
                 s_next[t], done[t] = info["final_obs"], term[t] | trunc
                 if trunc.any():   # cut by MaxStep: the future is bootstrapped from V(final obs)
-                    with torch.no_grad():
+                    with torch.inference_mode():
                         v_final[t, trunc] = agent.value(s_norm(s_next[t, trunc])).cpu().numpy()
                 for i in np.flatnonzero(info["_episode"]):
                     run["episodes"].append([float(info["episode"]["r"][i]),
                                             int(info["episode"]["l"][i]), bool(term[t, i])])
             run["episodes"] = run["episodes"][-EPISODE_WINDOW:]
-            with torch.no_grad():
+            with torch.inference_mode():
                 v_last = agent.value(s_norm(obs)).cpu().numpy()
 
             # Line 6: update the observation normalisation parameters with T_m
@@ -669,7 +675,7 @@ def train(cfg, resume=None, quiet=False):
             rnd_loss, r_i = float("nan"), np.zeros((T, N))
             if rnd_on:
                 s1 = s_norm(s_next.reshape(T * N, OBS_DIM))
-                with torch.no_grad():
+                with torch.inference_mode():
                     r_i = rnd.r_i(s1).reshape(T, N).cpu().numpy()
                 for _ in range(cfg.n_pre):
                     mb = torch.as_tensor(rng.choice(T * N, cfg.batch_size, replace=False))
@@ -708,7 +714,7 @@ def train(cfg, resume=None, quiet=False):
                     loss.backward()
                     nn.utils.clip_grad_norm_(agent.parameters(), cfg.max_grad_norm)
                     opt.step()
-                with torch.no_grad():   # http://joschu.net/blog/kl-approx.html
+                with torch.inference_mode():   # http://joschu.net/blog/kl-approx.html
                     log_ratio = logp_new - b["logp"][mb]
                     approx_kl = ((log_ratio.exp() - 1) - log_ratio).mean().item()
 
@@ -728,6 +734,10 @@ def train(cfg, resume=None, quiet=False):
                 approx_kl=approx_kl, lr=lr))
             write_metrics(metrics_path, rows)
             save_checkpoint(os.path.join(out, "model.pt"), cfg, run, parts, rng, arena)
+            for pct in SNAPSHOTS:   # model_25pct.pt, ...: the policy part-way, for Figs. 5-6
+                path = os.path.join(out, f"model_{pct}pct.pt")
+                if run["global_step"] >= pct / 100 * cfg.total_timesteps and not os.path.exists(path):
+                    save_checkpoint(path, cfg, run, parts, rng, arena)
             iteration += 1
             if not quiet and (iteration % 2 == 0 or run["global_step"] >= cfg.total_timesteps):
                 print(progress_line(rows[-1], cfg.total_timesteps), flush=True)
@@ -793,6 +803,15 @@ def read_metrics(path):
         header, *lines = f.read().split()
     names = header.split(",")
     return [dict(zip(names, map(float, line.split(",")))) for line in lines]
+
+
+def solved_at(rows, threshold=SOLVED_RETURN):
+    """(step, wall seconds) of the first iteration whose mean return over the last 100 finished
+    episodes reached `threshold`, or None."""
+    for row in rows:
+        if row["episodes"] >= EPISODE_WINDOW and row["return_mean"] >= threshold:
+            return row["global_step"], row["wall_s"]
+    return None
 
 
 def check_finite(name, value, step):
@@ -874,7 +893,7 @@ def evaluate(model_path, episodes=100, render=None, seed=0):
     paths, running = [[p] for p in arena.positions], np.ones(episodes, bool)
     success, length = np.zeros(episodes, bool), np.zeros(episodes, int)
     while running.any():
-        with torch.no_grad():
+        with torch.inference_mode():
             mean = agent.actor(torch.as_tensor(obs_rms.normalise(obs))).numpy()
         obs, _, term, trunc, info = arena.step(mean)
         final = info["final_obs"]
@@ -1050,7 +1069,14 @@ def main(argv=None):
             else:
                 cfg = Config(**given)
             out = train(cfg, resume=args.resume, quiet=args.quiet)
-            print(f"run saved in {out}/ (metrics.csv, model.pt, curves.png)")
+            rows = read_metrics(os.path.join(out, "metrics.csv"))
+            solved = solved_at(rows)
+            print(f"{cfg.scene}, {cfg.algo}, seed {cfg.seed}: " + (
+                f"the return over the last 100 episodes first reached {SOLVED_RETURN} at step "
+                f"{solved[0]:,.0f} ({solved[1]:.1f} s)" if solved else
+                f"the return over the last 100 episodes did not reach {SOLVED_RETURN} in "
+                f"{rows[-1]['global_step'] if rows else 0:,.0f} steps"))
+            print(f"run saved in {out}/ (metrics.csv, model.pt, curves.png, config.json)")
     except (ValueError, FileNotFoundError) as e:
         parser.error(str(e))
     except FloatingPointError as e:
