@@ -31,6 +31,8 @@ import json
 import math
 import os
 import signal
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -591,7 +593,7 @@ def train(cfg, resume=None, quiet=False):
     torch.set_num_threads(cfg.torch_threads)
     device = torch.device("cuda" if cfg.device == "cuda" or (
         cfg.device == "auto" and torch.cuda.is_available()) else "cpu")
-    out = cfg.out or os.path.join("runs", f"{cfg.scene}__{cfg.algo}__s{cfg.seed}")
+    out = run_dir(cfg)
     os.makedirs(out, exist_ok=True)
     write_atomic(os.path.join(out, "config.json"),
                  lambda f: f.write(json.dumps(dataclasses.asdict(cfg), indent=2).encode()))
@@ -927,6 +929,257 @@ def plot_trajectories(result, path, title):
 
 
 # =============================================================================================
+# The study: PPO against RND-PPO over seeds (the paper's Section IV, with statistics)
+# =============================================================================================
+
+ALGOS = ("ppo", "rnd_ppo")
+COLOURS = {"ppo": "tab:orange", "rnd_ppo": "tab:blue"}
+# Section IV: steps at which each single run of the paper first reached a return of about 4.8
+# (None: PPO never did within 1M steps in complex_dynamic).
+PAPER_STEPS = {"simple_static": {"rnd_ppo": 0.18e6, "ppo": 0.39e6},
+               "simple_dynamic": {"rnd_ppo": 0.18e6, "ppo": 0.52e6},
+               "complex_static": {"rnd_ppo": 0.20e6, "ppo": 0.34e6},
+               "complex_dynamic": {"rnd_ppo": 0.24e6, "ppo": None}}
+STUDY_STEPS = 1_000_000   # the paper's budget per run
+
+
+def run_dir(cfg):
+    return cfg.out or os.path.join("runs", f"{cfg.scene}__{cfg.algo}__s{cfg.seed}")
+
+
+def run_status(cfg):
+    """'done', 'partial' (same settings, resumable) or 'new': may a study reuse this run?"""
+    out = run_dir(cfg)
+    try:
+        with open(os.path.join(out, "config.json")) as f:
+            same = json.load(f) == dataclasses.asdict(cfg)
+    except (OSError, ValueError):
+        return "new"
+    if not same or not os.path.exists(os.path.join(out, "model.pt")):
+        return "new"
+    rows = read_metrics(os.path.join(out, "metrics.csv"))
+    return "done" if rows and rows[-1]["global_step"] >= cfg.total_timesteps else "partial"
+
+
+def run_all(cfgs, jobs):
+    """Trains every config that is not done yet, `jobs` runs at a time, each in a process of
+    its own; a partial run resumes. Ctrl-C reaches the runs too: each saves, then this raises."""
+    queue = [c for c in cfgs if run_status(c) != "done"]
+    running = []
+    try:
+        while queue or running:
+            while queue and len(running) < jobs:
+                c = queue.pop(0)
+                args = ["--resume", os.path.join(run_dir(c), "model.pt")] \
+                    if run_status(c) == "partial" else \
+                    [f"--{f.name.replace('_', '-')}={getattr(c, f.name)}"
+                     for f in dataclasses.fields(Config)]
+                running.append((c, subprocess.Popen([sys.executable, __file__, "--quiet"] + args)))
+            time.sleep(0.2)
+            for c, proc in list(running):
+                if proc.poll() is not None:
+                    running.remove((c, proc))
+                    if proc.returncode != 0:
+                        raise RuntimeError(f"run {run_dir(c)} failed (exit {proc.returncode})")
+    except KeyboardInterrupt:
+        for _, proc in running:
+            proc.wait()
+        raise
+
+
+def study_runs(cfg, scene, seeds):
+    """The configs of one study: both algorithms on seeds 1..seeds, all else as in cfg."""
+    return {algo: [dataclasses.replace(cfg, scene=scene, algo=algo, seed=k, out=os.path.join(
+        "runs", f"{scene}__{algo}__s{k}")) for k in range(1, seeds + 1)] for algo in ALGOS}
+
+
+def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
+    """--compare: trains PPO and RND-PPO on the same seeds for each scene (reusing finished
+    runs), then draws figures/<scene>_curves.png and, for the complex scenes, the trajectory
+    and novelty figures."""
+    for scene in scenes:
+        runs = study_runs(cfg, scene, seeds)
+        todo = [c for cs in runs.values() for c in cs if run_status(c) != "done"]
+        start = time.perf_counter()
+        run_all(todo, jobs)
+        if todo:   # the wall clock of a study that trained everything it shows
+            os.makedirs("runs", exist_ok=True)
+            with open(os.path.join("runs", f"study_{scene}.json"), "w") as f:
+                json.dump({"wall_s": time.perf_counter() - start, "runs": len(todo),
+                           "jobs": jobs}, f)
+        os.makedirs(fig_dir, exist_ok=True)
+        metrics = {algo: [read_metrics(os.path.join(run_dir(c), "metrics.csv")) for c in cs]
+                   for algo, cs in runs.items()}
+        plot_study_curves(metrics, os.path.join(fig_dir, f"{scene}_curves.png"),
+                          f"{scene}: {seeds} seeds, {cfg.total_timesteps:,} steps each")
+        if scene.startswith("complex"):
+            plot_training_trajectories({a: run_dir(cs[0]) for a, cs in runs.items()},
+                                       os.path.join(fig_dir, f"{scene}_trajectories.png"))
+            plot_novelty_maps(run_dir(runs["rnd_ppo"][0]),
+                              os.path.join(fig_dir, f"{scene}_novelty.png"))
+        print(f"{scene}: {len(todo)} runs trained, {2 * seeds - len(todo)} reused; figures in "
+              f"{fig_dir}/", flush=True)
+
+
+def study_rows(cfg, scene, seeds):
+    """Results-table rows of a finished study (None if any of its runs is not done)."""
+    runs = study_runs(cfg, scene, seeds)
+    if any(run_status(c) != "done" for cs in runs.values() for c in cs):
+        return None
+    with open(os.path.join("runs", f"study_{scene}.json")) as f:
+        timing = json.load(f)
+    rows = []
+    for algo, cs in runs.items():
+        metrics = [read_metrics(os.path.join(run_dir(c), "metrics.csv")) for c in cs]
+        rows.append(dict(scene=scene, algo=algo, solved=[solved_at(m) for m in metrics],
+                         seeds=seeds, budget=cfg.total_timesteps,
+                         paper=PAPER_STEPS.get(scene, {}).get(algo),
+                         final_return=np.mean([m[-1]["return_mean"] for m in metrics]),
+                         final_len=np.mean([m[-1]["ep_len_mean"] for m in metrics]),
+                         success=np.mean([cached_evaluation(run_dir(c))["success_rate"]
+                                          for c in cs]),
+                         wall_s=timing["wall_s"], jobs=timing["jobs"]))
+    return rows
+
+
+def cached_evaluation(out, episodes=100):
+    """Success rate of the deterministic policy over `episodes`, stored in eval.json beside
+    model.pt and recomputed only when the model has changed."""
+    path, model = os.path.join(out, "eval.json"), os.path.join(out, "model.pt")
+    step = load_checkpoint(model)["global_step"]
+    with contextlib.suppress(OSError, ValueError):
+        with open(path) as f:
+            saved = json.load(f)
+        if saved["global_step"] == step and saved["episodes"] == episodes:
+            return saved
+    result = evaluate(model, episodes)
+    saved = dict(global_step=step, episodes=episodes, success_rate=result["success_rate"],
+                 mean_steps=result["mean_steps"])
+    write_atomic(path, lambda f: f.write(json.dumps(saved).encode()))
+    return saved
+
+
+def plot_study_curves(metrics, path, title):
+    """Mean (line) and min-max over seeds (band) of return and episode length, per algorithm."""
+    plt = pyplot()
+    fig, (ax_r, ax_l) = plt.subplots(1, 2, figsize=(10, 3.8))
+    for algo, runs in metrics.items():
+        n = min(len(rows) for rows in runs)
+        steps = np.array([r["global_step"] for r in runs[0][:n]])
+        for ax, key in ((ax_r, "return_mean"), (ax_l, "ep_len_mean")):
+            y = np.array([[r[key] for r in rows[:n]] for rows in runs])
+            ok = ~np.isnan(y).any(0)   # once every seed has finished an episode
+            ax.plot(steps[ok], y[:, ok].mean(0), color=COLOURS[algo],
+                    label=f"{algo} (mean of {len(runs)})")
+            ax.fill_between(steps[ok], y[:, ok].min(0), y[:, ok].max(0), color=COLOURS[algo],
+                            alpha=0.2, lw=0, label="min-max over seeds")
+    ax_r.axhline(SOLVED_RETURN, color="0.5", ls=":", lw=1)
+    ax_r.set(ylabel="environment cumulative reward")
+    ax_l.set(ylabel="episode length (decisions)")
+    for ax in (ax_r, ax_l):
+        ax.set(xlabel="steps (decisions)")
+        ax.xaxis.set_major_formatter(lambda x, _: f"{x / 1e3:g}k")
+        ax.grid(alpha=0.3)
+    ax_l.legend(fontsize=8)
+    fig.suptitle(f"{title}; means over each run's last {EPISODE_WINDOW} episodes", fontsize=10)
+    fig.tight_layout()
+    write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=110))
+    plt.close(fig)
+
+
+def plot_training_trajectories(outs, path, episodes=6):
+    """The paper's Figs. 5-6: deterministic paths after 25, 50, 75 and 100 % of training."""
+    plt = pyplot()
+    fig, axes = plt.subplots(len(outs), 4, figsize=(14, 3.8 * len(outs)), squeeze=False)
+    for row, (algo, out) in zip(axes, outs.items()):
+        for ax, pct in zip(row, SNAPSHOTS + (100,)):
+            model = os.path.join(out, "model.pt" if pct == 100 else f"model_{pct}pct.pt")
+            result = evaluate(model, episodes)
+            draw_scene(ax, result["scene"])
+            for p, ok in zip(result["paths"], result["success"]):
+                ax.plot(p[:, 0], p[:, 1], lw=1, color="tab:green" if ok else "tab:purple")
+            ax.set_title(f"{algo}, {pct} % of training: {result['success_rate']:.0%} reach",
+                         fontsize=9)
+    fig.suptitle("deterministic policy; green: reached the target, purple: truncated",
+                 fontsize=10)
+    fig.tight_layout()
+    write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=90))
+    plt.close(fig)
+
+
+def novelty(model_path, grid=40):
+    """Eq. (3)'s r_i for the AGV at rest at each point of a grid over the arena (heading +z,
+    the first target spot in view), with a checkpoint's RND and normaliser: where it is still
+    curious. Returns (xs, zs, r_i) with NaN inside shelves."""
+    ckpt = load_checkpoint(model_path)
+    cfg, scene = Config(**ckpt["config"]), scene_from_dict(ckpt["scene"])
+    rnd = RND(cfg.rnd_hidden, cfg.rnd_k)
+    rnd.load_state_dict(ckpt["rnd"])
+    obs_rms = RunningMeanStd(OBS_DIM)
+    obs_rms.load_state_dict(ckpt["obs_rms"])
+    h = scene.side / 2 - AGV_RADIUS
+    xs = zs = np.linspace(-h, h, grid)
+    points = np.array([(x, z) for z in zs for x in xs])
+    arena = AGVArena(scene, len(points))
+    arena.reset()
+    for body, origin, p in zip(arena.bodies, arena.origins, points):
+        body.position = tuple(origin + p)
+    with torch.inference_mode():
+        r_i = rnd.r_i(torch.as_tensor(obs_rms.normalise(arena._observe(np.arange(len(points)))))
+                      ).numpy()
+    inside = np.array([min(box_distance(p, s) for s in scene.shelves) < AGV_RADIUS
+                       if scene.shelves else False for p in points])
+    return xs, zs, np.where(inside, np.nan, r_i).reshape(grid, grid), scene
+
+
+def plot_novelty_maps(out, path):
+    plt = pyplot()
+    fig, axes = plt.subplots(1, 4, figsize=(15, 3.9))
+    for ax, pct in zip(axes, SNAPSHOTS + (100,)):
+        xs, zs, r_i, scene = novelty(os.path.join(out, "model.pt" if pct == 100 else
+                                                  f"model_{pct}pct.pt"))
+        im = ax.imshow(r_i, origin="lower", extent=(xs[0], xs[-1], zs[0], zs[-1]), cmap="magma")
+        draw_scene(ax, scene)
+        for patch in ax.patches[:4]:
+            patch.set_alpha(0.3)
+        ax.set_title(f"r_i after {pct} % of training", fontsize=9)
+        fig.colorbar(im, ax=ax, fraction=0.046)
+    fig.suptitle(f"RND novelty r_i (Eq. 3) of the AGV at rest at each point, {os.path.basename(out)}",
+                 fontsize=10)
+    fig.tight_layout()
+    write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=90))
+    plt.close(fig)
+
+
+def results_markdown(table):
+    """The README's results table from compare()'s rows."""
+    lines = ["| scene | algo | steps to return 4.8: median (range), seeds that got there | "
+             "paper (one run) | final return | final episode length | deterministic success "
+             "(100 episodes) | study wall clock |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in table:
+        got = [x[0] for x in r["solved"] if x]
+        steps = (f"{np.median(got) / 1e6:.2f}M ({min(got) / 1e6:.2f}-{max(got) / 1e6:.2f}M), "
+                 f"{len(got)}/{r['seeds']}") if got else \
+            f"not within {r['budget'] / 1e6:g}M, 0/{r['seeds']}"
+        paper = f"{r['paper'] / 1e6:.2f}M" if r.get("paper") else "not within 1M"
+        lines.append(f"| {r['scene']} | {r['algo']} | {steps} | {paper} | {r['final_return']:.2f} |"
+                     f" {r['final_len']:.0f} | {r['success']:.0%} | {r['wall_s'] / 60:.0f} min |")
+    return "\n".join(lines) + "\n"
+
+
+def write_readme_results(markdown, readme="README.md"):
+    """Replaces the block between the results markers of the README with `markdown`."""
+    start, end = "<!-- results:start -->", "<!-- results:end -->"
+    with open(readme) as f:
+        text = f.read()
+    if start not in text or end not in text:
+        raise ValueError(f"{readme} has no {start} ... {end} block for the results")
+    head, rest = text.split(start)
+    text = head + start + "\n" + markdown + end + rest.split(end, 1)[1]
+    write_atomic(readme, lambda f: f.write(text.encode()))
+
+
+# =============================================================================================
 # Benchmark and figures
 # =============================================================================================
 
@@ -1032,11 +1285,38 @@ def build_parser():
                         help="episodes for --eval (default: 100)")
     parser.add_argument("--render", action="store_true",
                         help="with --eval: save a top view of the trajectories next to model.pt")
+    parser.add_argument("--compare", action="store_true",
+                        help="the study: train ppo and rnd_ppo on seeds 1..--seeds of --scene "
+                             "(or --scene all), reusing finished runs; write figures/ and the "
+                             f"README's results table (default budget {STUDY_STEPS:,} steps)")
+    parser.add_argument("--seeds", type=int, default=5, help="seeds per algorithm for --compare "
+                        "(default: 5)")
+    parser.add_argument("--jobs", type=int, default=2, help="runs trained at a time by "
+                        "--compare (default: 2, the fastest on 2 cores)")
     parser.add_argument("--benchmark", action="store_true",
                         help="print env and training steps per second, then exit")
     parser.add_argument("--plot-scenes", action="store_true",
                         help="write figures/scene_<name>.png for every scene, then exit")
     return parser
+
+
+def study(given, seeds, jobs):
+    """--compare from the command line: check everything, train, draw, tabulate."""
+    if "out" in given:
+        raise ValueError("--compare writes runs/<scene>__<algo>__s<seed>/; drop --out")
+    if seeds < 1 or jobs < 1:
+        raise ValueError(f"--seeds and --jobs must be at least 1, got {seeds} and {jobs}")
+    scenes = list(PAPER_STEPS) if given.get("scene") == "all" else \
+        [given.get("scene", Config.scene)]
+    cfg = Config(**{**given, "total_timesteps": given.get("total_timesteps", STUDY_STEPS)})
+    for scene in scenes:
+        validate(dataclasses.replace(cfg, scene=scene))
+    compare(cfg, scenes, seeds, jobs)
+    rows = [row for scene in SCENES for row in study_rows(cfg, scene, seeds) or []]
+    table = results_markdown(rows)
+    write_atomic(os.path.join("figures", "results.md"), lambda f: f.write(table.encode()))
+    write_readme_results(table)
+    print(table)
 
 
 def main(argv=None):
@@ -1049,6 +1329,8 @@ def main(argv=None):
                 print("wrote", path)
         elif args.benchmark:
             benchmark(Config(**given))
+        elif args.compare:
+            study(given, args.seeds, args.jobs)
         elif args.eval:
             if args.episodes < 1:
                 raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
@@ -1079,8 +1361,12 @@ def main(argv=None):
             print(f"run saved in {out}/ (metrics.csv, model.pt, curves.png, config.json)")
     except (ValueError, FileNotFoundError) as e:
         parser.error(str(e))
+    except KeyboardInterrupt:
+        print("interrupted: finished runs and checkpoints are kept; the same command resumes",
+              file=sys.stderr)
+        return 130
     except FloatingPointError as e:
-        print(f"error: {e}", file=os.sys.stderr)
+        print(f"error: {e}", file=sys.stderr)
         return 1
     return 0
 
