@@ -974,7 +974,8 @@ def run_all(cfgs, jobs):
                     if run_status(c) == "partial" else \
                     [f"--{f.name.replace('_', '-')}={getattr(c, f.name)}"
                      for f in dataclasses.fields(Config)]
-                running.append((c, subprocess.Popen([sys.executable, __file__, "--quiet"] + args)))
+                running.append((c, subprocess.Popen(
+                    [sys.executable, os.path.abspath(__file__), "--quiet"] + args)))
             time.sleep(0.2)
             for c, proc in list(running):
                 if proc.poll() is not None:
@@ -1021,7 +1022,7 @@ def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
               f"{fig_dir}/", flush=True)
 
 
-def study_rows(cfg, scene, seeds):
+def study_rows(cfg, scene, seeds, eval_episodes=100):
     """Results-table rows of a finished study (None if any of its runs is not done)."""
     runs = study_runs(cfg, scene, seeds)
     if any(run_status(c) != "done" for cs in runs.values() for c in cs):
@@ -1036,8 +1037,8 @@ def study_rows(cfg, scene, seeds):
                          paper=PAPER_STEPS.get(scene, {}).get(algo),
                          final_return=np.mean([m[-1]["return_mean"] for m in metrics]),
                          final_len=np.mean([m[-1]["ep_len_mean"] for m in metrics]),
-                         success=np.mean([cached_evaluation(run_dir(c))["success_rate"]
-                                          for c in cs]),
+                         success=np.mean([cached_evaluation(run_dir(c), eval_episodes)
+                                          ["success_rate"] for c in cs]),
                          wall_s=timing["wall_s"], jobs=timing["jobs"]))
     return rows
 

@@ -646,3 +646,63 @@ def test_cli_refuses_bad_settings_before_training(argv, message, capsys, tmp_pat
     assert e.value.code == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+
+
+# =============================================================================================
+# The study (--compare)
+# =============================================================================================
+
+def test_run_status_tells_done_partial_and_new(tmp_path, monkeypatch):
+    cfg = tiny_config(tmp_path, total_timesteps=64 + 3 * 128)
+    assert agv.run_status(cfg) == "new"
+    real = agv.save_checkpoint
+
+    def save_then_ctrl_c(*args):   # one Ctrl-C arrives during the first iteration's saves
+        real(*args)
+        if not hasattr(save_then_ctrl_c, "sent"):
+            save_then_ctrl_c.sent = os.kill(os.getpid(), signal.SIGINT)
+    monkeypatch.setattr(agv, "save_checkpoint", save_then_ctrl_c)
+    agv.train(cfg, quiet=True)
+    assert agv.read_metrics(os.path.join(cfg.out, "metrics.csv"))[-1]["global_step"] == 64 + 128
+    assert agv.run_status(cfg) == "partial"
+    monkeypatch.setattr(agv, "save_checkpoint", real)
+    agv.train(cfg, resume=os.path.join(cfg.out, "model.pt"), quiet=True)
+    assert agv.run_status(cfg) == "done"
+    assert agv.run_status(agv.dataclasses.replace(cfg, beta=0.3)) == "new"
+
+
+def test_compare_trains_both_algorithms_then_reuses_them(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    cfg = agv.Config(**{**TINY, "total_timesteps": 64 + 128})
+    agv.compare(cfg, ["simple_static"], seeds=1, jobs=2)
+    assert "2 runs trained, 0 reused" in capsys.readouterr().out
+    models = [tmp_path / "runs" / f"simple_static__{a}__s1" / "model.pt" for a in agv.ALGOS]
+    stamps = [m.stat().st_mtime_ns for m in models]
+    assert (tmp_path / "figures" / "simple_static_curves.png").exists()
+    agv.compare(cfg, ["simple_static"], seeds=1, jobs=2)
+    assert "0 runs trained, 2 reused" in capsys.readouterr().out
+    assert [m.stat().st_mtime_ns for m in models] == stamps
+    rows = agv.study_rows(cfg, "simple_static", seeds=1, eval_episodes=2)
+    assert [r["algo"] for r in rows] == ["ppo", "rnd_ppo"]
+    table = agv.results_markdown(rows)
+    assert "| simple_static | ppo | not within" in table and "0.39M" in table
+    readme = tmp_path / "README.md"
+    readme.write_text("intro\n<!-- results:start -->\nold\n<!-- results:end -->\nrest\n")
+    agv.write_readme_results(table, str(readme))
+    text = readme.read_text()
+    assert "old" not in text and table in text and text.startswith("intro") and "rest" in text
+
+
+def test_training_snapshots_trajectories_and_novelty_map(tmp_path, monkeypatch):
+    room = agv.Scene("room", 10.0, (-2.5, -2.5), ((2.5, 2.5),), ((-1.0, 0.0, 1.0, 1.0),), 40, 10.0)
+    monkeypatch.setitem(agv.SCENES, "room", room)
+    out = agv.train(tiny_config(tmp_path, scene="room", total_timesteps=64 + 4 * 128), quiet=True)
+    for pct in agv.SNAPSHOTS:
+        ckpt = torch.load(os.path.join(out, f"model_{pct}pct.pt"), weights_only=True)
+        assert ckpt["global_step"] >= pct / 100 * (64 + 4 * 128)
+    xs, zs, r_i, scene = agv.novelty(os.path.join(out, "model.pt"), grid=20)
+    assert r_i.shape == (20, 20) and scene == room
+    assert np.isnan(r_i).any() and (r_i[~np.isnan(r_i)] > 0).all()   # NaN inside the shelf
+    agv.plot_training_trajectories({"rnd_ppo": out}, str(tmp_path / "t.png"), episodes=2)
+    agv.plot_novelty_maps(out, str(tmp_path / "n.png"))
+    assert (tmp_path / "t.png").stat().st_size > 0 and (tmp_path / "n.png").stat().st_size > 0
