@@ -433,6 +433,7 @@ class RewardNormaliser:
 
     The RND paper's recipe: keep a per-env discounted sum R <- gamma R + r, track its variance
     over time and envs, and scale rewards by 1 / std(R) so that one reward scale fits any task.
+    The sum runs on across episode ends (RND's non-episodic view); it only sets a scale.
     """
 
     def __init__(self, num_envs, gamma):

@@ -706,3 +706,46 @@ def test_training_snapshots_trajectories_and_novelty_map(tmp_path, monkeypatch):
     agv.plot_training_trajectories({"rnd_ppo": out}, str(tmp_path / "t.png"), episodes=2)
     agv.plot_novelty_maps(out, str(tmp_path / "n.png"))
     assert (tmp_path / "t.png").stat().st_size > 0 and (tmp_path / "n.png").stat().st_size > 0
+
+
+# =============================================================================================
+# The README's quick commands work as written
+# =============================================================================================
+README = os.path.join(os.path.dirname(os.path.abspath(agv.__file__)), "README.md")
+QUICK_COMMANDS = [
+    "python rnd_ppo_agv.py --help",
+    "python rnd_ppo_agv.py --plot-scenes",
+    "python rnd_ppo_agv.py --scene simple_static --total-timesteps 8192 --out runs/smoke --quiet",
+    "python rnd_ppo_agv.py --eval runs/smoke/model.pt --episodes 4 --render",
+]
+
+
+def test_readme_quick_commands_run_as_written(tmp_path, monkeypatch, capsys):
+    text = open(README).read()
+    monkeypatch.chdir(tmp_path)
+    for command in QUICK_COMMANDS:
+        assert command in text, f"README no longer shows: {command}"
+        argv = command.split()[2:]
+        if argv == ["--help"]:
+            with pytest.raises(SystemExit) as e:
+                agv.main(argv)
+            assert e.value.code == 0
+        else:
+            assert agv.main(argv) == 0, command
+    out = capsys.readouterr().out
+    assert "--n-pre N_PRE" in out and "success rate" in out
+    assert (tmp_path / "figures" / "scene_complex_dynamic.png").exists()
+    assert (tmp_path / "runs" / "smoke" / "trajectories.png").exists()
+
+
+def test_readme_scene_example_trains(tmp_path, monkeypatch):
+    text = open(README).read()
+    code = text.split("```python\n", 1)[1].split("```", 1)[0]
+    assert "agv.Scene(" in code and "agv.train(" in code
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(agv, "SCENES", dict(agv.SCENES))   # the example registers a scene
+    short = code.replace("total_timesteps=200_000", "total_timesteps=4096, num_envs=4, "
+                                                    "batch_size=64, warmup_steps=64")
+    assert short != code
+    exec(short, {"__name__": "readme_example"})   # its import finds this very module
+    assert (tmp_path / "runs" / "my_aisle__rnd_ppo__s1" / "model.pt").exists()
