@@ -869,9 +869,7 @@ def plot_curves(rows, path, title):
     ax_r.legend(loc="lower right", fontsize=8)
     fig.suptitle(f"{title}: means over the last {EPISODE_WINDOW} finished episodes "
                  "(fewer before the first 100)", fontsize=10)
-    fig.tight_layout()
-    write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=110))
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
 
 
 def pyplot():
@@ -880,6 +878,19 @@ def pyplot():
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     return plt
+
+
+def save_figure(fig, path, dpi=110):
+    fig.tight_layout()
+    write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=dpi))
+    pyplot().close(fig)
+
+
+def draw_paths(ax, result):
+    """An evaluation's paths on its scene: green reached the target, purple was truncated."""
+    draw_scene(ax, result["scene"])
+    for p, ok in zip(result["paths"], result["success"]):
+        ax.plot(p[:, 0], p[:, 1], lw=0.9, alpha=0.7, color="tab:green" if ok else "tab:purple")
 
 
 # =============================================================================================
@@ -917,16 +928,12 @@ def evaluate(model_path, episodes=100, render=None, seed=0):
 def plot_trajectories(result, path, title):
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(5.2, 5.6))
-    draw_scene(ax, result["scene"])
-    for p, ok in zip(result["paths"], result["success"]):
-        ax.plot(p[:, 0], p[:, 1], lw=0.8, alpha=0.6, color="tab:green" if ok else "tab:purple")
+    draw_paths(ax, result)
     ax.plot([], [], color="tab:green", label="reached the target")
     ax.plot([], [], color="tab:purple", label="truncated at MaxStep")
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2, fontsize=7)
     ax.set_title(title, fontsize=9)
-    fig.tight_layout()
-    write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=110))
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
 
 
 # =============================================================================================
@@ -1084,9 +1091,7 @@ def plot_study_curves(metrics, path, title):
         ax.grid(alpha=0.3)
     ax_l.legend(fontsize=8)
     fig.suptitle(f"{title}; means over each run's last {EPISODE_WINDOW} episodes", fontsize=10)
-    fig.tight_layout()
-    write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=110))
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
 
 
 def plot_training_trajectories(outs, path, episodes=6):
@@ -1097,16 +1102,12 @@ def plot_training_trajectories(outs, path, episodes=6):
         for ax, pct in zip(row, SNAPSHOTS + (100,)):
             model = os.path.join(out, "model.pt" if pct == 100 else f"model_{pct}pct.pt")
             result = evaluate(model, episodes)
-            draw_scene(ax, result["scene"])
-            for p, ok in zip(result["paths"], result["success"]):
-                ax.plot(p[:, 0], p[:, 1], lw=1, color="tab:green" if ok else "tab:purple")
+            draw_paths(ax, result)
             ax.set_title(f"{algo}, {pct} % of training: {result['success_rate']:.0%} reach",
                          fontsize=9)
     fig.suptitle("deterministic policy; green: reached the target, purple: truncated",
                  fontsize=10)
-    fig.tight_layout()
-    write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=90))
-    plt.close(fig)
+    save_figure(fig, path, dpi=90)
 
 
 def novelty(model_path, grid=40):
@@ -1148,9 +1149,7 @@ def plot_novelty_maps(out, path):
         fig.colorbar(im, ax=ax, fraction=0.046)
     fig.suptitle(f"RND novelty r_i (Eq. 3) of the AGV at rest at each point, {os.path.basename(out)}",
                  fontsize=10)
-    fig.tight_layout()
-    write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=90))
-    plt.close(fig)
+    save_figure(fig, path, dpi=90)
 
 
 def results_markdown(table):
@@ -1254,10 +1253,8 @@ def plot_scenes(out_dir="figures", seed=0):
         ax.set_title(f"{scene.name}: {scene.side:g} x {scene.side:g} m, MaxStep {scene.max_steps}"
                      f"\nsolid: 360-degree sensor, dashed: 120-degree forward sensor", fontsize=9)
         ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=3, fontsize=7)
-        fig.tight_layout()
         paths.append(os.path.join(out_dir, f"scene_{scene.name}.png"))
-        fig.savefig(paths[-1], dpi=110)
-        plt.close(fig)
+        save_figure(fig, paths[-1])
     return paths
 
 
