@@ -1030,6 +1030,19 @@ def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
               f"{fig_dir}/", flush=True)
 
 
+def random_success(scene, episodes=100, seed=0):
+    """How often the untrained policy's noise, N(0, 1) forces clipped to [-1, 1], reaches the
+    target within MaxStep: how sparse a scene's reward is before any learning."""
+    arena = AGVArena(scene, episodes, seed=seed)
+    arena.reset()
+    rng, running, hit = np.random.default_rng(seed), np.ones(episodes, bool), np.zeros(episodes, bool)
+    while running.any():
+        _, _, term, trunc, _ = arena.step(rng.normal(size=(episodes, 2)))
+        hit |= running & term
+        running &= ~(term | trunc)
+    return float(hit.mean())
+
+
 def study_rows(cfg, scene, seeds, eval_episodes=100):
     """Results-table rows of a finished study (None if any of its runs is not done)."""
     runs = study_runs(cfg, scene, seeds)
@@ -1047,7 +1060,8 @@ def study_rows(cfg, scene, seeds, eval_episodes=100):
                          final_len=np.mean([m[-1]["ep_len_mean"] for m in metrics]),
                          success=np.mean([cached_evaluation(run_dir(c), eval_episodes)
                                           ["success_rate"] for c in cs]),
-                         wall_s=timing["wall_s"], jobs=timing["jobs"]))
+                         wall_s=timing["wall_s"], jobs=timing["jobs"],
+                         random=random_success(scene, eval_episodes)))
     return rows
 
 
@@ -1156,7 +1170,8 @@ def results_markdown(table):
     """The README's results table from compare()'s rows."""
     lines = ["| scene | algo | steps to return 4.8: median (range), seeds that got there | "
              "paper (one run) | final return | final episode length | deterministic success "
-             "(100 episodes) | study wall clock |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "(100 episodes) | random policy success | study wall clock |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in table:
         got = [x[0] for x in r["solved"] if x]
         steps = (f"{np.median(got) / 1e6:.2f}M ({min(got) / 1e6:.2f}-{max(got) / 1e6:.2f}M), "
@@ -1164,7 +1179,8 @@ def results_markdown(table):
             f"not within {r['budget'] / 1e6:g}M, 0/{r['seeds']}"
         paper = f"{r['paper'] / 1e6:.2f}M" if r.get("paper") else "not within 1M"
         lines.append(f"| {r['scene']} | {r['algo']} | {steps} | {paper} | {r['final_return']:.2f} |"
-                     f" {r['final_len']:.0f} | {r['success']:.0%} | {r['wall_s'] / 60:.0f} min |")
+                     f" {r['final_len']:.0f} | {r['success']:.0%} | {r['random']:.0%} |"
+                     f" {r['wall_s'] / 60:.0f} min |")
     return "\n".join(lines) + "\n"
 
 

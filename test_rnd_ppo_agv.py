@@ -40,9 +40,11 @@ def test_scenes_match_the_paper():
         s = agv.SCENES[name]
         assert s.start == start and list(s.targets) == targets
         assert s.max_steps == max_steps and s.side == side
-        walls = s.boxes[:4]  # four walls whose inner faces are at +-side/2
-        assert {w[2] for w in walls if w[0] < -side / 2} >= {-side / 2}
-        assert max(w[1] for w in walls) == side / 2 and min(w[3] for w in walls) == -side / 2
+        bottom, top, left, right = s.boxes[:4]   # walls, inner faces at +-side/2
+        h = side / 2
+        assert (bottom[3], top[1], left[2], right[0]) == (-h, h, -h, h)
+        for wall in (bottom, top):    # they span the whole side, corners included
+            assert wall[0] <= -h and wall[2] >= h
 
 
 def test_dynamic_targets_are_drawn_uniformly_from_the_spots():
