@@ -13,12 +13,14 @@ Reading order (search for a section's title):
   Algorithm 1            train(): lines 1-20 of the pseudocode, each block marked "Line k"
   Run outputs            checkpoints (model.pt), metrics.csv, curves.png, Ctrl-C handling
   Evaluation             evaluate(): the deterministic policy, trajectories (Figs. 5-6)
+  The study              --compare: PPO against RND-PPO over seeds, figures, results table
   Benchmark and figures  --benchmark, --plot-scenes (Fig. 1)
   Command line           main()
 
 Run:
   python rnd_ppo_agv.py --scene simple_static         # train RND-PPO (--algo ppo: baseline)
   python rnd_ppo_agv.py --eval runs/simple_static__rnd_ppo__s1/model.pt --render
+  python rnd_ppo_agv.py --compare --scene all --seeds 5   # the study of the README
   python rnd_ppo_agv.py --benchmark                   # env and training steps per second
   python rnd_ppo_agv.py --plot-scenes                 # figures/scene_<name>.png
 """
