@@ -1282,37 +1282,40 @@ def plot_scenes(out_dir="figures", seed=0):
 
 def build_parser():
     parser = argparse.ArgumentParser(
-        description="Train RND-PPO (or the PPO baseline) on an AGV warehouse scene, evaluate a "
-                    "trained model, or benchmark the arena. " + __doc__.split("\n")[0],
+        description=__doc__.split("\n")[0] + " Trains RND-PPO (or the PPO baseline) on a "
+        "warehouse scene unless another action is given.",
+        epilog="examples:\n" + __doc__.split("Run:\n")[1].rstrip(),
         formatter_class=argparse.RawDescriptionHelpFormatter)
+    settings = parser.add_argument_group("settings of a run (the Config fields)")
     for field in dataclasses.fields(Config):   # one flag per Config field; only given ones
         help = field.metadata["help"]               # are set, so --resume can tell them apart
         if field.name == "scene":
             help += f" ({', '.join(SCENES)})"
-        parser.add_argument("--" + field.name.replace("_", "-"), dest=field.name,
+        settings.add_argument("--" + field.name.replace("_", "-"), dest=field.name,
                             type={"int": int, "float": float, "str": str}[field.type],
                             default=argparse.SUPPRESS, help=f"{help} (default: {field.default})")
-    parser.add_argument("--quiet", action="store_true", help="no progress lines")
-    parser.add_argument("--resume", metavar="MODEL_PT",
+    actions = parser.add_argument_group("what to do (default: train)")
+    actions.add_argument("--quiet", action="store_true", help="no progress lines")
+    actions.add_argument("--resume", metavar="MODEL_PT",
                         help="continue the run saved in this model.pt (its settings are kept; "
                              "--total-timesteps may extend it)")
-    parser.add_argument("--eval", metavar="MODEL_PT", help="evaluate this model.pt instead of "
+    actions.add_argument("--eval", metavar="MODEL_PT", help="evaluate this model.pt instead of "
                         "training: the deterministic (mean) policy")
-    parser.add_argument("--episodes", type=int, default=100,
+    actions.add_argument("--episodes", type=int, default=100,
                         help="episodes for --eval (default: 100)")
-    parser.add_argument("--render", action="store_true",
+    actions.add_argument("--render", action="store_true",
                         help="with --eval: save a top view of the trajectories next to model.pt")
-    parser.add_argument("--compare", action="store_true",
+    actions.add_argument("--compare", action="store_true",
                         help="the study: train ppo and rnd_ppo on seeds 1..--seeds of --scene "
                              "(or --scene all), reusing finished runs; write figures/ and the "
                              f"README's results table (default budget {STUDY_STEPS:,} steps)")
-    parser.add_argument("--seeds", type=int, default=5, help="seeds per algorithm for --compare "
+    actions.add_argument("--seeds", type=int, default=5, help="seeds per algorithm for --compare "
                         "(default: 5)")
-    parser.add_argument("--jobs", type=int, default=2, help="runs trained at a time by "
+    actions.add_argument("--jobs", type=int, default=2, help="runs trained at a time by "
                         "--compare (default: 2, the fastest on 2 cores)")
-    parser.add_argument("--benchmark", action="store_true",
+    actions.add_argument("--benchmark", action="store_true",
                         help="print env and training steps per second, then exit")
-    parser.add_argument("--plot-scenes", action="store_true",
+    actions.add_argument("--plot-scenes", action="store_true",
                         help="write figures/scene_<name>.png for every scene, then exit")
     return parser
 
