@@ -1358,7 +1358,8 @@ def main(argv=None):
                 if args.render else None
             result = evaluate(args.eval, args.episodes, render)
             print(f"{args.eval}: success rate {result['success_rate']:.0%} over {args.episodes}"
-                  f" episodes, mean steps to the target {result['mean_steps']:.1f}")
+                  " episodes, " + (f"mean steps to the target {result['mean_steps']:.1f}"
+                                   if result["success"].any() else "none reached the target"))
             if render:
                 print("wrote", render)
         else:
