@@ -998,36 +998,46 @@ def run_all(cfgs, jobs):
         raise
 
 
+def study_tag(cfg):
+    """'' for the study's own settings (the defaults, STUDY_STEPS steps), else the settings that
+    differ, e.g. '__beta2.0': a study with other settings keeps its runs and figures apart."""
+    reference = Config(total_timesteps=STUDY_STEPS)
+    return "".join(f"__{f.name}{getattr(cfg, f.name)}" for f in dataclasses.fields(Config)
+                   if f.name not in ("scene", "algo", "seed", "out")
+                   and getattr(cfg, f.name) != getattr(reference, f.name))
+
+
 def study_runs(cfg, scene, seeds):
     """The configs of one study: both algorithms on seeds 1..seeds, all else as in cfg."""
     return {algo: [dataclasses.replace(cfg, scene=scene, algo=algo, seed=k, out=os.path.join(
-        "runs", f"{scene}__{algo}__s{k}")) for k in range(1, seeds + 1)] for algo in ALGOS}
+        "runs", f"{scene}__{algo}__s{k}{study_tag(cfg)}")) for k in range(1, seeds + 1)]
+        for algo in ALGOS}
 
 
 def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
     """--compare: trains PPO and RND-PPO on the same seeds for each scene (reusing finished
     runs), then draws figures/<scene>_curves.png and, for the complex scenes, the trajectory
-    and novelty figures."""
+    and novelty figures (<scene><study_tag>_... for settings other than the study's)."""
     for scene in scenes:
-        runs = study_runs(cfg, scene, seeds)
+        name, runs = scene + study_tag(cfg), study_runs(cfg, scene, seeds)
         todo = [c for cs in runs.values() for c in cs if run_status(c) != "done"]
         start = time.perf_counter()
         run_all(todo, jobs)
         if todo:   # the wall clock of a study that trained everything it shows
             os.makedirs("runs", exist_ok=True)
-            with open(os.path.join("runs", f"study_{scene}.json"), "w") as f:
+            with open(os.path.join("runs", f"study_{name}.json"), "w") as f:
                 json.dump({"wall_s": time.perf_counter() - start, "runs": len(todo),
                            "jobs": jobs}, f)
         os.makedirs(fig_dir, exist_ok=True)
         metrics = {algo: [read_metrics(os.path.join(run_dir(c), "metrics.csv")) for c in cs]
                    for algo, cs in runs.items()}
-        plot_study_curves(metrics, os.path.join(fig_dir, f"{scene}_curves.png"),
-                          f"{scene}: {seeds} seeds, {cfg.total_timesteps:,} steps each")
+        plot_study_curves(metrics, os.path.join(fig_dir, f"{name}_curves.png"),
+                          f"{name}: {seeds} seeds, {cfg.total_timesteps:,} steps each")
         if scene.startswith("complex"):
             plot_training_trajectories({a: run_dir(cs[0]) for a, cs in runs.items()},
-                                       os.path.join(fig_dir, f"{scene}_trajectories.png"))
+                                       os.path.join(fig_dir, f"{name}_trajectories.png"))
             plot_novelty_maps(run_dir(runs["rnd_ppo"][0]),
-                              os.path.join(fig_dir, f"{scene}_novelty.png"))
+                              os.path.join(fig_dir, f"{name}_novelty.png"))
         print(f"{scene}: {len(todo)} runs trained, {2 * seeds - len(todo)} reused; figures in "
               f"{fig_dir}/", flush=True)
 
@@ -1050,7 +1060,7 @@ def study_rows(cfg, scene, seeds, eval_episodes=100):
     runs = study_runs(cfg, scene, seeds)
     if any(run_status(c) != "done" for cs in runs.values() for c in cs):
         return None
-    with open(os.path.join("runs", f"study_{scene}.json")) as f:
+    with open(os.path.join("runs", f"study_{scene}{study_tag(cfg)}.json")) as f:
         timing = json.load(f)
     rows = []
     for algo, cs in runs.items():
@@ -1139,8 +1149,9 @@ def novelty(model_path, grid=40):
     h = scene.side / 2 - AGV_RADIUS
     xs = zs = np.linspace(-h, h, grid)
     points = np.array([(x, z) for z in zs for x in xs])
-    arena = AGVArena(scene, len(points))
+    arena = AGVArena(scene, len(points), seed=0)
     arena.reset()
+    arena.target_positions[:] = scene.targets[0]   # only the observation sees the target here
     for body, origin, p in zip(arena.bodies, arena.origins, points):
         body.position = tuple(origin + p)
     with torch.inference_mode():
@@ -1163,8 +1174,8 @@ def plot_novelty_maps(out, path):
             patch.set_alpha(0.3)
         ax.set_title(f"r_i after {pct} % of training", fontsize=9)
         fig.colorbar(im, ax=ax, fraction=0.046)
-    fig.suptitle(f"RND novelty r_i (Eq. 3) of the AGV at rest at each point, {os.path.basename(out)}",
-                 fontsize=10)
+    fig.suptitle(f"RND novelty r_i (Eq. 3) of the AGV at rest at each point, target at "
+                 f"{scene.targets[0]}; {os.path.basename(out)}", fontsize=10)
     save_figure(fig, path, dpi=90)
 
 
@@ -1307,8 +1318,9 @@ def build_parser():
                         help="with --eval: save a top view of the trajectories next to model.pt")
     actions.add_argument("--compare", action="store_true",
                         help="the study: train ppo and rnd_ppo on seeds 1..--seeds of --scene "
-                             "(or --scene all), reusing finished runs; write figures/ and the "
-                             f"README's results table (default budget {STUDY_STEPS:,} steps)")
+                             "(or --scene all), reusing finished runs; write figures/ and, for "
+                             "the default settings, the README's results table (default budget "
+                             f"{STUDY_STEPS:,} steps)")
     actions.add_argument("--seeds", type=int, default=5, help="seeds per algorithm for --compare "
                         "(default: 5)")
     actions.add_argument("--jobs", type=int, default=2, help="runs trained at a time by "
@@ -1334,8 +1346,10 @@ def study(given, seeds, jobs):
     compare(cfg, scenes, seeds, jobs)
     rows = [row for scene in SCENES for row in study_rows(cfg, scene, seeds) or []]
     table = results_markdown(rows)
-    write_atomic(os.path.join("figures", "results.md"), lambda f: f.write(table.encode()))
-    write_readme_results(table)
+    tag = study_tag(cfg)
+    write_atomic(os.path.join("figures", f"results{tag}.md"), lambda f: f.write(table.encode()))
+    if not tag and seeds == 5:   # the README shows the study of its own settings only
+        write_readme_results(table)
     print(table)
 
 

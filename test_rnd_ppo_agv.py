@@ -678,9 +678,12 @@ def test_compare_trains_both_algorithms_then_reuses_them(tmp_path, monkeypatch, 
     cfg = agv.Config(**{**TINY, "total_timesteps": 64 + 128})
     agv.compare(cfg, ["simple_static"], seeds=1, jobs=2)
     assert "2 runs trained, 0 reused" in capsys.readouterr().out
-    models = [tmp_path / "runs" / f"simple_static__{a}__s1" / "model.pt" for a in agv.ALGOS]
+    tag = agv.study_tag(cfg)   # settings other than the study's: their own run directories
+    assert tag.startswith("__total_timesteps192") and agv.study_tag(
+        agv.Config(total_timesteps=agv.STUDY_STEPS)) == ""
+    models = [tmp_path / "runs" / f"simple_static__{a}__s1{tag}" / "model.pt" for a in agv.ALGOS]
     stamps = [m.stat().st_mtime_ns for m in models]
-    assert (tmp_path / "figures" / "simple_static_curves.png").exists()
+    assert (tmp_path / "figures" / f"simple_static{tag}_curves.png").exists()
     agv.compare(cfg, ["simple_static"], seeds=1, jobs=2)
     assert "0 runs trained, 2 reused" in capsys.readouterr().out
     assert [m.stat().st_mtime_ns for m in models] == stamps
@@ -704,6 +707,7 @@ def test_training_snapshots_trajectories_and_novelty_map(tmp_path, monkeypatch):
         assert ckpt["global_step"] >= pct / 100 * (64 + 4 * 128)
     xs, zs, r_i, scene = agv.novelty(os.path.join(out, "model.pt"), grid=20)
     assert r_i.shape == (20, 20) and scene == room
+    np.testing.assert_array_equal(r_i, agv.novelty(os.path.join(out, "model.pt"), grid=20)[2])
     assert np.isnan(r_i).any() and (r_i[~np.isnan(r_i)] > 0).all()   # NaN inside the shelf
     agv.plot_training_trajectories({"rnd_ppo": out}, str(tmp_path / "t.png"), episodes=2)
     agv.plot_novelty_maps(out, str(tmp_path / "n.png"))
