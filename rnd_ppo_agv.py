@@ -229,7 +229,8 @@ def cast_rays(origins, angles, half, boxes, centres, radius, ray_length):
         tz1 = (boxes[:, 3] - origins[:, None, None, 1]) * iz
     t_in = np.fmax(np.fmin(tx0, tx1), np.fmin(tz0, tz1))             # fmin/fmax skip the NaN
     t_out = np.fmin(np.fmax(tx0, tx1), np.fmax(tz0, tz1))            # of 0 * inf (ray on a face)
-    t_box = np.where((t_in <= t_out) & (t_out >= 0), np.maximum(t_in, 0.0), np.inf).min(-1, initial=np.inf)
+    hit = (t_in <= t_out) & (t_out >= 0)
+    t_box = np.where(hit, np.maximum(t_in, 0.0), np.inf).min(-1, initial=np.inf)  # K may be 0
     # The walls, seen from inside: the ray leaves the square through the face it heads for.
     with np.errstate(divide="ignore"):
         t_box = np.fmin(t_box, np.fmin((np.copysign(half, dx) - origins[:, :1]) / dx,
@@ -618,7 +619,7 @@ def train(cfg, resume=None, quiet=False):
     run = {"global_step": 0, "wall_s": 0.0, "episodes": []}   # episodes: [return, length, hit]
     t0, wall0, step0 = time.perf_counter(), 0.0, 0
     if resume is not None:
-        ckpt = load_checkpoint(resume, device)
+        ckpt = load_checkpoint(resume)   # on the CPU: load_state_dict moves it where it goes
         for name, part in parts.items():
             part.load_state_dict(ckpt[name])
         rng.bit_generator.state, arena.rng.bit_generator.state = ckpt["rng"], ckpt["arena_rng"]
@@ -741,7 +742,8 @@ def train(cfg, resume=None, quiet=False):
             save_checkpoint(os.path.join(out, "model.pt"), cfg, run, parts, rng, arena)
             for pct in SNAPSHOTS:   # model_25pct.pt, ...: the policy part-way, for Figs. 5-6
                 path = os.path.join(out, f"model_{pct}pct.pt")
-                if run["global_step"] >= pct / 100 * cfg.total_timesteps and not os.path.exists(path):
+                due = run["global_step"] >= pct / 100 * cfg.total_timesteps
+                if due and not os.path.exists(path):
                     save_checkpoint(path, cfg, run, parts, rng, arena)
             iteration += 1
             if not quiet and (iteration % 2 == 0 or run["global_step"] >= cfg.total_timesteps):
@@ -1047,7 +1049,8 @@ def random_success(scene, episodes=100, seed=0):
     target within MaxStep: how sparse a scene's reward is before any learning."""
     arena = AGVArena(scene, episodes, seed=seed)
     arena.reset()
-    rng, running, hit = np.random.default_rng(seed), np.ones(episodes, bool), np.zeros(episodes, bool)
+    rng = np.random.default_rng(seed)
+    running, hit = np.ones(episodes, bool), np.zeros(episodes, bool)
     while running.any():
         _, _, term, trunc, _ = arena.step(rng.normal(size=(episodes, 2)))
         hit |= running & term
