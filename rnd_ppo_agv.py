@@ -768,7 +768,8 @@ def write_atomic(path, write):
 def save_checkpoint(path, cfg, run, parts, rng, arena):
     """model.pt: only tensors, numbers, strings, lists and dicts (loadable with weights_only)."""
     ckpt = {name: part.state_dict() for name, part in parts.items()}
-    ckpt.update(run, config=dataclasses.asdict(cfg), scene=dataclasses.asdict(arena.scene),
+    scene = json.loads(json.dumps(dataclasses.asdict(arena.scene)))   # tuples become lists
+    ckpt.update(run, config=dataclasses.asdict(cfg), scene=scene,
                 rng=rng.bit_generator.state,
                 arena_rng=arena.rng.bit_generator.state, torch_rng=torch.get_rng_state())
     write_atomic(path, lambda f: torch.save(ckpt, f))
