@@ -755,3 +755,22 @@ def test_readme_scene_example_trains(tmp_path, monkeypatch):
     assert short != code
     exec(short, {"__name__": "readme_example"})   # its import finds this very module
     assert (tmp_path / "runs" / "my_aisle__rnd_ppo__s1" / "model.pt").exists()
+
+
+def test_checkpoint_holds_only_plain_types(tmp_path):
+    out = agv.train(tiny_config(tmp_path, total_timesteps=64 + 128), quiet=True)
+    ckpt = torch.load(os.path.join(out, "model.pt"), weights_only=True)
+
+    def walk(x, path):
+        if isinstance(x, dict):
+            for k, v in x.items():
+                assert isinstance(k, (str, int)), path
+                walk(v, f"{path}.{k}")
+        elif isinstance(x, (list, tuple)):
+            # torch's own Adam state_dict keeps its betas as a tuple; nothing else may
+            assert isinstance(x, list) or path.endswith(".betas"), path
+            for i, v in enumerate(x):
+                walk(v, f"{path}[{i}]")
+        else:
+            assert x is None or isinstance(x, (torch.Tensor, bool, int, float, str)), path
+    walk(ckpt, "ckpt")
