@@ -774,3 +774,17 @@ def test_checkpoint_holds_only_plain_types(tmp_path):
         else:
             assert x is None or isinstance(x, (torch.Tensor, bool, int, float, str)), path
     walk(ckpt, "ckpt")
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--compare", "--seeds", "0"], "--seeds and --jobs must be at least 1"),
+    (["--compare", "--scene", "warehouse"], "valid scenes: simple_static"),
+    (["--compare", "--out", "x"], "drop --out"),
+    (["--resume", "x/model.pt", "--beta", "2"], "drop ['beta']"),
+])
+def test_cli_refuses_bad_study_and_resume_requests(argv, message, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as e:
+        agv.main(argv)
+    assert e.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists()
