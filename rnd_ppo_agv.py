@@ -335,13 +335,12 @@ class AGVArena:
 
     def _reset_copies(self, idx):
         """Put the copies in idx back at the start, at rest, and draw their targets."""
+        self.target_positions[idx] = self.spots[self.rng.integers(len(self.spots), size=len(idx))]
         for i in idx:
             body = self.bodies[i]
             body.position = tuple(self.origins[i] + self.scene.start)
             body.velocity = (0.0, 0.0)
             body.force = (0.0, 0.0)
-        self.target_positions[idx] = self.spots[self.rng.integers(len(self.spots), size=len(idx))]
-        for i in idx:
             self.target_bodies[i].position = tuple(self.origins[i] + self.target_positions[i])
         self.headings[idx] = math.pi / 2
         self.steps[idx] = 0
@@ -630,7 +629,7 @@ def train(cfg, resume=None, quiet=False):
         # random policy (RND's recipe)
         for pct in SNAPSHOTS:
             with contextlib.suppress(FileNotFoundError):
-                os.remove(os.path.join(out, f"model_{pct}pct.pt"))
+                os.remove(snapshot_path(out, pct))
         for _ in range(-(-cfg.warmup_steps // N)):
             obs, *_ = arena.step(rng.uniform(-1, 1, (N, 2)))
             obs_rms.update(obs)
@@ -741,7 +740,7 @@ def train(cfg, resume=None, quiet=False):
             write_metrics(metrics_path, rows)
             save_checkpoint(os.path.join(out, "model.pt"), cfg, run, parts, rng, arena)
             for pct in SNAPSHOTS:   # model_25pct.pt, ...: the policy part-way, for Figs. 5-6
-                path = os.path.join(out, f"model_{pct}pct.pt")
+                path = snapshot_path(out, pct)
                 due = run["global_step"] >= pct / 100 * cfg.total_timesteps
                 if due and not os.path.exists(path):
                     save_checkpoint(path, cfg, run, parts, rng, arena)
@@ -773,6 +772,11 @@ def save_checkpoint(path, cfg, run, parts, rng, arena):
                 rng=rng.bit_generator.state,
                 arena_rng=arena.rng.bit_generator.state, torch_rng=torch.get_rng_state())
     write_atomic(path, lambda f: torch.save(ckpt, f))
+
+
+def snapshot_path(out, pct):
+    """The checkpoint of run directory `out` after pct % of training (100: model.pt)."""
+    return os.path.join(out, "model.pt" if pct == 100 else f"model_{pct}pct.pt")
 
 
 def load_checkpoint(path, device="cpu"):
@@ -1130,8 +1134,7 @@ def plot_training_trajectories(outs, path, episodes=6):
     fig, axes = plt.subplots(len(outs), 4, figsize=(14, 3.8 * len(outs)), squeeze=False)
     for row, (algo, out) in zip(axes, outs.items()):
         for ax, pct in zip(row, SNAPSHOTS + (100,)):
-            model = os.path.join(out, "model.pt" if pct == 100 else f"model_{pct}pct.pt")
-            result = evaluate(model, episodes)
+            result = evaluate(snapshot_path(out, pct), episodes)
             draw_paths(ax, result)
             ax.set_title(f"{algo}, {pct} % of training: {result['success_rate']:.0%} reach",
                          fontsize=9)
@@ -1170,8 +1173,7 @@ def plot_novelty_maps(out, path):
     plt = pyplot()
     fig, axes = plt.subplots(1, 4, figsize=(15, 3.9))
     for ax, pct in zip(axes, SNAPSHOTS + (100,)):
-        xs, zs, r_i, scene = novelty(os.path.join(out, "model.pt" if pct == 100 else
-                                                  f"model_{pct}pct.pt"))
+        xs, zs, r_i, scene = novelty(snapshot_path(out, pct))
         im = ax.imshow(r_i, origin="lower", extent=(xs[0], xs[-1], zs[0], zs[-1]), cmap="magma")
         draw_scene(ax, scene)
         for patch in ax.patches[:4]:
@@ -1392,11 +1394,11 @@ def main(argv=None):
             out = train(cfg, resume=args.resume, quiet=args.quiet)
             rows = read_metrics(os.path.join(out, "metrics.csv"))
             solved = solved_at(rows)
-            print(f"{cfg.scene}, {cfg.algo}, seed {cfg.seed}: " + (
-                f"the return over the last 100 episodes first reached {SOLVED_RETURN} at step "
-                f"{solved[0]:,.0f} ({solved[1]:.1f} s)" if solved else
-                f"the return over the last 100 episodes did not reach {SOLVED_RETURN} in "
-                f"{rows[-1]['global_step'] if rows else 0:,.0f} steps"))
+            outcome = (f"first reached {SOLVED_RETURN} at step {solved[0]:,.0f} "
+                       f"({solved[1]:.1f} s)" if solved else f"did not reach {SOLVED_RETURN} in "
+                       f"{rows[-1]['global_step'] if rows else 0:,.0f} steps")
+            print(f"{cfg.scene}, {cfg.algo}, seed {cfg.seed}: the return over the last "
+                  f"{EPISODE_WINDOW} episodes {outcome}")
             print(f"run saved in {out}/ (metrics.csv, model.pt, curves.png, config.json)")
     except (ValueError, FileNotFoundError) as e:
         parser.error(str(e))
