@@ -11,31 +11,30 @@ Reading order (search for a section's title):
   Section III            RunningMeanStd and RewardNormaliser, ActorCritic (pi_theta, V), RND
                          (f, f_hat, Eq. (3) r_i), gae (Eq. (4) generalised), ppo_loss (Eqs. 5-6)
   Algorithm 1            train(): lines 1-20 of the pseudocode, each block marked "Line k"
-  Run outputs            checkpoints (model.pt), metrics.csv, curves.png, Ctrl-C handling
-  Evaluation             evaluate(): the deterministic policy, trajectories (Figs. 5-6)
-  The study              --compare: PPO against RND-PPO over seeds, figures, results table
-  Benchmark and figures  --benchmark, --plot-scenes (Fig. 1)
-  Command line           main()
+  Run files              RunFiles: config.json, metrics.csv, model.pt, resume, Ctrl-C
+  Evaluation and figures evaluate(), novelty(), the paper's Figs. 1 and 3-8
+  The study              --compare: PPO against RND-PPO over seeds, results table
+  Benchmark              --benchmark
+  Command line           main(); `python rnd_ppo_agv.py --help` lists every flag and example
 
-Run:
-  python rnd_ppo_agv.py --scene simple_static         # train RND-PPO (--algo ppo: baseline)
-  python rnd_ppo_agv.py --eval runs/simple_static__rnd_ppo__s1/model.pt --render
-  python rnd_ppo_agv.py --compare --scene all --seeds 5   # the study of the README
-  python rnd_ppo_agv.py --benchmark                   # env and training steps per second
-  python rnd_ppo_agv.py --plot-scenes                 # figures/scene_<name>.png
+Run:  python rnd_ppo_agv.py --scene simple_static      (trains RND-PPO; --algo ppo: baseline)
 """
 from __future__ import annotations
 
 import argparse
+import collections
 import contextlib
+import copy
 import dataclasses
 import json
 import math
+import multiprocessing
 import os
 import signal
-import subprocess
 import sys
+import tempfile
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 
 import numpy as np
 import pymunk
@@ -577,29 +576,22 @@ def validate(cfg):
     return cfg
 
 
-METRICS = ("global_step", "wall_s", "sps", "return_mean", "ep_len_mean", "success_rate",
-           "episodes", "r_i_mean", "policy_loss", "value_loss", "rnd_loss", "entropy",
-           "approx_kl", "lr")
 EPISODE_WINDOW = 100      # metrics average the last 100 finished episodes
 SOLVED_RETURN = 4.8       # the paper's mark: 5 - length/MaxStep, the target reached nearly always
-SNAPSHOTS = (25, 50, 75)  # percent of training at which a copy of model.pt is kept
 
 
 def train(cfg, resume=None, quiet=False):
-    """Algorithm 1. Trains `cfg.algo` on `cfg.scene`; writes metrics.csv, config.json, model.pt
-    and curves.png in the run directory, which it returns. `resume` is a model.pt to continue.
+    """Algorithm 1. Trains `cfg.algo` on `cfg.scene` and returns the run directory, where
+    RunFiles keeps config.json, metrics.csv, model.pt and curves.png. `resume` is a model.pt
+    to continue.
 
     Ctrl-C finishes the current iteration, saves everything and returns; a NaN or inf in a loss
-    raises FloatingPointError naming it, leaving the last good model.pt in place.
+    raises FloatingPointError naming it, after saving the last good iteration to model.pt.
     """
     validate(cfg)
     torch.set_num_threads(cfg.torch_threads)
     device = torch.device("cuda" if cfg.device == "cuda" or (
         cfg.device == "auto" and torch.cuda.is_available()) else "cpu")
-    out = run_dir(cfg)
-    os.makedirs(out, exist_ok=True)
-    write_atomic(os.path.join(out, "config.json"),
-                 lambda f: f.write(json.dumps(dataclasses.asdict(cfg), indent=2).encode()))
     rnd_on = cfg.algo == "rnd_ppo"
     beta = cfg.beta if rnd_on else 0.0   # the PPO baseline: no intrinsic reward
     T, N = cfg.num_steps, cfg.num_envs
@@ -613,61 +605,50 @@ def train(cfg, resume=None, quiet=False):
     rnd_opt = torch.optim.Adam(rnd.f_hat.parameters(), lr=cfg.rnd_lr, fused=True)
     obs_rms = RunningMeanStd(OBS_DIM)
     r_e_norm, r_i_norm = RewardNormaliser(N, cfg.gamma), RewardNormaliser(N, cfg.gamma)
-    parts = dict(agent=agent, rnd=rnd, opt=opt, rnd_opt=rnd_opt, obs_rms=obs_rms,
-                 r_e_norm=r_e_norm, r_i_norm=r_i_norm)       # everything a checkpoint holds
-    run = {"global_step": 0, "wall_s": 0.0, "episodes": []}   # episodes: [return, length, hit]
-    t0, wall0, step0 = time.perf_counter(), 0.0, 0
-    if resume is not None:
-        ckpt = load_checkpoint(resume)   # on the CPU: load_state_dict moves it where it goes
-        for name, part in parts.items():
-            part.load_state_dict(ckpt[name])
-        rng.bit_generator.state, arena.rng.bit_generator.state = ckpt["rng"], ckpt["arena_rng"]
-        torch.set_rng_state(ckpt["torch_rng"])
-        run = {k: ckpt[k] for k in run}
-        wall0, step0 = run["wall_s"], run["global_step"]
-    else:  # a fresh run: no stale snapshots; warm the observation statistics up with a
-        # random policy (RND's recipe)
-        for pct in SNAPSHOTS:
-            with contextlib.suppress(FileNotFoundError):
-                os.remove(snapshot_path(out, pct))
-        for _ in range(-(-cfg.warmup_steps // N)):
+
+    # TRY NOT TO MODIFY: the run's files, and where a resumed run left off
+    files = RunFiles(cfg, dict(agent=agent, rnd=rnd, opt=opt, rnd_opt=rnd_opt, obs_rms=obs_rms,
+                               r_e_norm=r_e_norm, r_i_norm=r_i_norm), rng, arena, quiet)
+    global_step, episodes = files.start(resume)  # episodes: deque of (return, length, reached)
+    if resume is None:   # warm the observation statistics up with a random policy (RND's recipe)
+        for _ in range(math.ceil(cfg.warmup_steps / N)):
             obs, *_ = arena.step(rng.uniform(-1, 1, (N, 2)))
             obs_rms.update(obs)
-            run["global_step"] += N
+            global_step += N
         obs, _ = arena.reset()
-    metrics_path = os.path.join(out, "metrics.csv")
-    rows = [r for r in read_metrics(metrics_path) if r["global_step"] <= run["global_step"]] \
-        if resume is not None else []
-    iteration = 0
 
-    def s_norm(x):  # the observation every network sees
+    def s_norm(x):   # the observation every network sees
         return torch.as_tensor(obs_rms.normalise(x), device=device)
 
-    with deferred_interrupt() as stop:
-        while run["global_step"] < cfg.total_timesteps and not stop["now"]:
-            lr = cfg.lr * (1.0 - run["global_step"] / cfg.total_timesteps)   # linear decay
+    with deferred_interrupt() as stop, files:   # leaving saves model.pt (and curves.png)
+        # Line 4: for m = 1 to M, M = total_timesteps / (num_envs x num_steps) iterations
+        while global_step < cfg.total_timesteps and not stop["now"]:
+            lr = cfg.lr * (1.0 - global_step / cfg.total_timesteps)   # linear decay
             opt.param_groups[0]["lr"] = lr
 
-            # Line 5: collect T_m = {s_t, s_t+1, a_t, r_e_t} by running pi_theta for T decisions
+            # Line 5: collect T_m = {s_t, s_t+1, a_t, r_e_t} by running pi_theta for T decisions.
+            # s_t is stored normalised, as the policy saw it: line 6 moves the statistics, and
+            # Eq. (5)'s ratio must compare the old and new policy on the same input. s_t+1 is
+            # stored raw: line 6 learns from it, and lines 7-12 normalise it afterwards.
             s = np.zeros((T, N, OBS_DIM), np.float32)
-            s_next = np.zeros((T, N, OBS_DIM), np.float32)      # raw s_t+1 (final obs at an end)
-            a, logp, v, v_final, r_e = (np.zeros((T, N, 2), np.float32), *np.zeros((4, T, N)))
-            term, done = np.zeros((T, N), bool), np.zeros((T, N), bool)
+            s_next = np.zeros((T, N, OBS_DIM), np.float32)   # the final obs where an episode ended
+            a = np.zeros((T, N, 2), np.float32)
+            r_e, logp, v, v_final = np.zeros((4, T, N))       # v_final: V(s_t+1) at a truncation
+            terminated, done = np.zeros((T, N), bool), np.zeros((T, N), bool)
             for t in range(T):
-                st = s_norm(obs)
+                s_t = s_norm(obs)
                 with torch.inference_mode():
-                    at, logp_t, v_t = agent.act(st)
-                s[t], a[t] = st.cpu().numpy(), at.cpu().numpy()
+                    a_t, logp_t, v_t = agent.act(s_t)
+                s[t], a[t] = s_t.cpu().numpy(), a_t.cpu().numpy()
                 logp[t], v[t] = logp_t.cpu().numpy(), v_t.cpu().numpy()
-                obs, r_e[t], term[t], trunc, info = arena.step(a[t])  # the env clips a to [-1, 1]
-                s_next[t], done[t] = info["final_obs"], term[t] | trunc
-                if trunc.any():   # cut by MaxStep: the future is bootstrapped from V(final obs)
+                obs, r_e[t], terminated[t], truncated, info = arena.step(a[t])  # env clips a
+                s_next[t], done[t] = info["final_obs"], terminated[t] | truncated
+                if truncated.any():   # cut by MaxStep: the future is bootstrapped from V(final obs)
                     with torch.inference_mode():
-                        v_final[t, trunc] = agent.value(s_norm(s_next[t, trunc])).cpu().numpy()
-                for i in np.flatnonzero(info["_episode"]):
-                    run["episodes"].append([float(info["episode"]["r"][i]),
-                                            int(info["episode"]["l"][i]), bool(term[t, i])])
-            run["episodes"] = run["episodes"][-EPISODE_WINDOW:]
+                        v_final[t, truncated] = agent.value(s_norm(s_next[t, truncated])).cpu().numpy()
+                for i in np.flatnonzero(info["_episode"]):   # TRY NOT TO MODIFY: episode stats
+                    episodes.append((float(info["episode"]["r"][i]), int(info["episode"]["l"][i]),
+                                     bool(terminated[t, i])))
             with torch.inference_mode():
                 v_last = agent.value(s_norm(obs)).cpu().numpy()
 
@@ -679,13 +660,13 @@ def train(cfg, resume=None, quiet=False):
             # T_m's, already collected on line 5. r_i is the novelty the agent met while collecting.
             rnd_loss, r_i = float("nan"), np.zeros((T, N))
             if rnd_on:
-                s1 = s_norm(s_next.reshape(T * N, OBS_DIM))
+                s_next_norm = s_norm(s_next.reshape(T * N, OBS_DIM))
                 with torch.inference_mode():
-                    r_i = rnd.r_i(s1).reshape(T, N).cpu().numpy()
+                    r_i = rnd.r_i(s_next_norm).reshape(T, N).cpu().numpy()
                 for _ in range(cfg.n_pre):
                     mb = torch.as_tensor(rng.choice(T * N, cfg.batch_size, replace=False))
-                    loss = rnd.r_i(s1[mb]).mean()
-                    rnd_loss = check_finite("RND loss", loss.item(), run["global_step"])
+                    loss = rnd.r_i(s_next_norm[mb]).mean()
+                    rnd_loss = check_finite("RND loss", loss.item(), global_step)
                     rnd_opt.zero_grad()
                     loss.backward()
                     rnd_opt.step()
@@ -697,63 +678,154 @@ def train(cfg, resume=None, quiet=False):
             r = cfg.alpha * r_e_hat + beta * r_i_hat
             # Line 16: advantages with the value (GAE; Eq. (4) is its lambda = 1 case)
             v_next = np.where(done, v_final, np.concatenate([v[1:], v_last[None]]))
-            adv, ret = gae(r, v, v_next, term, done, cfg.gamma, cfg.gae_lambda)
+            adv, ret = gae(r, v, v_next, terminated, done, cfg.gamma, cfg.gae_lambda)
 
             # Lines 17-20: E epochs of minibatches of B, maximising Eq. (6) with Adam
-            b = {k: torch.as_tensor(x.reshape(T * N, *x.shape[2:]), dtype=torch.float32,
-                                    device=device)
-                 for k, x in dict(s=s, a=a, logp=logp, adv=adv, ret=ret).items()}
-            for _ in range(cfg.epochs):
+            data = {k: torch.as_tensor(x.reshape(T * N, *x.shape[2:]), dtype=torch.float32,
+                                       device=device)
+                    for k, x in dict(s=s, a=a, logp=logp, adv=adv, ret=ret).items()}
+            for epoch in range(cfg.epochs):
+                kls = []
                 for mb in torch.as_tensor(rng.permutation(T * N)).split(cfg.batch_size):
-                    dist = agent.dist(b["s"][mb])
-                    logp_new = dist.log_prob(b["a"][mb]).sum(-1)
-                    adv_mb = b["adv"][mb]
+                    dist = agent.dist(data["s"][mb])
+                    logp_new = dist.log_prob(data["a"][mb]).sum(-1)
+                    adv_mb = data["adv"][mb]
                     adv_mb = (adv_mb - adv_mb.mean()) / (adv_mb.std() + 1e-8)
-                    policy_loss = ppo_loss(logp_new, b["logp"][mb], adv_mb, cfg.clip_eps)
-                    value_loss = 0.5 * (agent.value(b["s"][mb]) - b["ret"][mb]).pow(2).mean()
+                    policy_loss = ppo_loss(logp_new, data["logp"][mb], adv_mb, cfg.clip_eps)
+                    value_loss = 0.5 * (agent.value(data["s"][mb]) - data["ret"][mb]).pow(2).mean()
                     entropy = dist.entropy().sum(-1).mean()
                     loss = policy_loss + cfg.vf_coef * value_loss - cfg.ent_coef * entropy
                     for name, x in (("policy loss", policy_loss), ("value loss", value_loss)):
-                        check_finite(name, x.item(), run["global_step"])   # before any step
+                        check_finite(name, x.item(), global_step)   # before any step
                     opt.zero_grad()
                     loss.backward()
                     nn.utils.clip_grad_norm_(agent.parameters(), cfg.max_grad_norm)
                     opt.step()
-                with torch.inference_mode():   # http://joschu.net/blog/kl-approx.html
-                    log_ratio = logp_new - b["logp"][mb]
-                    approx_kl = ((log_ratio.exp() - 1) - log_ratio).mean().item()
+                    with torch.inference_mode():   # http://joschu.net/blog/kl-approx.html
+                        log_ratio = logp_new.detach() - data["logp"][mb]
+                        kls.append(((log_ratio.exp() - 1) - log_ratio).mean().item())
 
-            # Bookkeeping: a metrics row, a progress line and a checkpoint for every iteration
-            run["global_step"] += T * N
-            elapsed = time.perf_counter() - t0
-            run["wall_s"] = wall0 + elapsed
-            ep = np.array(run["episodes"], dtype=float).reshape(-1, 3)
-            rows.append(dict(
-                global_step=run["global_step"], wall_s=run["wall_s"],
-                sps=(run["global_step"] - step0) / elapsed,
-                return_mean=ep[:, 0].mean() if len(ep) else float("nan"),
-                ep_len_mean=ep[:, 1].mean() if len(ep) else float("nan"),
-                success_rate=ep[:, 2].mean() if len(ep) else float("nan"), episodes=len(ep),
+            # TRY NOT TO MODIFY: a metrics row and a progress line every iteration, a checkpoint
+            # every CHECKPOINT_EVERY iterations
+            global_step += T * N
+            files.log(global_step, episodes, dict(
                 r_i_mean=float(r_i.mean()), policy_loss=policy_loss.item(),
                 value_loss=value_loss.item(), rnd_loss=rnd_loss, entropy=entropy.item(),
-                approx_kl=approx_kl, lr=lr))
-            write_metrics(metrics_path, rows)
-            save_checkpoint(os.path.join(out, "model.pt"), cfg, run, parts, rng, arena)
-            for pct in SNAPSHOTS:   # model_25pct.pt, ...: the policy part-way, for Figs. 5-6
-                path = snapshot_path(out, pct)
-                due = run["global_step"] >= pct / 100 * cfg.total_timesteps
-                if due and not os.path.exists(path):
-                    save_checkpoint(path, cfg, run, parts, rng, arena)
-            iteration += 1
-            if not quiet and (iteration % 2 == 0 or run["global_step"] >= cfg.total_timesteps):
-                print(progress_line(rows[-1], cfg.total_timesteps), flush=True)
-    plot_curves(rows, os.path.join(out, "curves.png"), f"{cfg.scene}, {cfg.algo}, seed {cfg.seed}")
-    return out
+                approx_kl=float(np.mean(kls)),   # over the last epoch's minibatches
+                lr=lr))
+    return files.out
 
 
 # =============================================================================================
-# Run outputs: checkpoints, metrics, curves, interrupts
+# Run files: config.json, metrics.csv, checkpoints, resume, interrupts
 # =============================================================================================
+# Just shuttling the bookkeeping away from train(), as nanoGPT does.
+
+METRICS = ("global_step", "wall_s", "sps", "return_mean", "ep_len_mean", "success_rate",
+           "episodes", "r_i_mean", "policy_loss", "value_loss", "rnd_loss", "entropy",
+           "approx_kl", "lr")
+SNAPSHOTS = (25, 50, 75)  # percent of training at which a copy of model.pt is kept
+CHECKPOINT_EVERY = 10     # iterations between two writes of model.pt (also at the end)
+
+
+class RunFiles:
+    """Everything train() writes, in run_dir(cfg): config.json at the start, one metrics.csv
+    row appended per iteration, model.pt every CHECKPOINT_EVERY iterations and on leaving the
+    `with` block (the end, Ctrl-C, a NaN stop), model_25pct.pt ... when due, curves.png at the
+    end. `parts` are the objects with a state_dict that a checkpoint holds."""
+
+    def __init__(self, cfg, parts, rng, arena, quiet):
+        self.cfg, self.parts, self.rng, self.arena, self.quiet = cfg, parts, rng, arena, quiet
+        self.out = run_dir(cfg)
+        self.metrics = os.path.join(self.out, "metrics.csv")
+        self.t0, self.wall0, self.step0, self.iteration = time.perf_counter(), 0.0, 0, 0
+        self.rows, self.last_good = [], None   # last_good: the last finished iteration's state
+        os.makedirs(self.out, exist_ok=True)
+        write_atomic(os.path.join(self.out, "config.json"),
+                     lambda f: f.write(json.dumps(dataclasses.asdict(cfg), indent=2).encode()))
+
+    def start(self, resume):
+        """A fresh run: drop stale snapshots, start metrics.csv; returns (0, no episodes).
+        A resumed one: restore every part and RNG, keep the metrics rows up to the checkpoint;
+        returns its step count and its last episodes."""
+        episodes = collections.deque(maxlen=EPISODE_WINDOW)
+        if resume is None:
+            for stale in [snapshot_path(self.out, pct) for pct in SNAPSHOTS] + ["eval.json"]:
+                with contextlib.suppress(FileNotFoundError):
+                    os.remove(os.path.join(self.out, stale))
+        else:
+            ckpt = load_checkpoint(resume)   # on the CPU: load_state_dict moves it where it goes
+            for name, part in self.parts.items():
+                part.load_state_dict(ckpt[name])
+            self.rng.bit_generator.state = ckpt["rng"]
+            self.arena.rng.bit_generator.state = ckpt["arena_rng"]
+            torch.set_rng_state(ckpt["torch_rng"])
+            self.wall0, self.step0 = ckpt["wall_s"], ckpt["global_step"]
+            episodes.extend(map(tuple, ckpt["episodes"]))
+            self.rows = [r for r in read_metrics(self.metrics) if r["global_step"] <= self.step0]
+        write_atomic(self.metrics, lambda f: f.write("".join(
+            map(metrics_line, [None] + self.rows)).encode()))
+        return self.step0, episodes
+
+    def log(self, global_step, episodes, stats):
+        """One iteration done: a metrics row, maybe a progress line, checkpoints when due."""
+        elapsed = time.perf_counter() - self.t0
+        ep = np.array(episodes, dtype=float).reshape(-1, 3)
+        row = dict(global_step=global_step, wall_s=self.wall0 + elapsed,
+                   sps=(global_step - self.step0) / elapsed,
+                   return_mean=ep[:, 0].mean() if len(ep) else float("nan"),
+                   ep_len_mean=ep[:, 1].mean() if len(ep) else float("nan"),
+                   success_rate=ep[:, 2].mean() if len(ep) else float("nan"),
+                   episodes=len(ep), **stats)
+        self.rows.append(row)
+        with open(self.metrics, "a") as f:
+            f.write(metrics_line(row))
+        self.last_good = copy.deepcopy(self.checkpoint(global_step, row["wall_s"], episodes))
+        self.iteration += 1
+        if self.iteration % CHECKPOINT_EVERY == 0:
+            self.save(snapshot_path(self.out, 100))
+        for pct in SNAPSHOTS:   # model_25pct.pt, ...: the policy part-way, for Figs. 5-6
+            path = snapshot_path(self.out, pct)
+            if global_step >= pct / 100 * self.cfg.total_timesteps and not os.path.exists(path):
+                self.save(path)
+        if not self.quiet and (self.iteration % 2 == 0 or
+                               global_step >= self.cfg.total_timesteps):
+            print(progress_line(row, self.cfg.total_timesteps), flush=True)
+
+    def checkpoint(self, global_step, wall_s, episodes):
+        """model.pt's content: only tensors, numbers, strings, lists and dicts (weights_only)."""
+        ckpt = {name: part.state_dict() for name, part in self.parts.items()}
+        ckpt.update(global_step=global_step, wall_s=wall_s, episodes=list(map(list, episodes)),
+                    config=dataclasses.asdict(self.cfg),
+                    scene=json.loads(json.dumps(dataclasses.asdict(self.arena.scene))),  # lists
+                    rng=self.rng.bit_generator.state, arena_rng=self.arena.rng.bit_generator.state,
+                    torch_rng=torch.get_rng_state())
+        return ckpt
+
+    def save(self, path):
+        write_atomic(path, lambda f: torch.save(self.last_good, f))
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, error, traceback):
+        """Leaving train()'s loop: save the last finished iteration, whatever happened."""
+        if self.last_good is not None:
+            self.save(snapshot_path(self.out, 100))
+        if kind is None:
+            plot_curves(self.rows, os.path.join(self.out, "curves.png"),
+                        f"{self.cfg.scene}, {self.cfg.algo}, seed {self.cfg.seed}")
+        elif kind is FloatingPointError:   # say what model.pt now holds
+            raise FloatingPointError(f"{error} " + (
+                f"model.pt holds the last good iteration, step {self.last_good['global_step']:,}."
+                if self.last_good else "No iteration had finished; no model.pt was written.")
+            ) from None
+        return False
+
+
+def run_dir(cfg):
+    return cfg.out or os.path.join("runs", f"{cfg.scene}__{cfg.algo}__s{cfg.seed}")
+
 
 def write_atomic(path, write):
     """Write a file through `write(f)` into a temporary file, then rename it over `path`: a
@@ -762,16 +834,6 @@ def write_atomic(path, write):
     with open(tmp, "wb") as f:
         write(f)
     os.replace(tmp, path)
-
-
-def save_checkpoint(path, cfg, run, parts, rng, arena):
-    """model.pt: only tensors, numbers, strings, lists and dicts (loadable with weights_only)."""
-    ckpt = {name: part.state_dict() for name, part in parts.items()}
-    scene = json.loads(json.dumps(dataclasses.asdict(arena.scene)))   # tuples become lists
-    ckpt.update(run, config=dataclasses.asdict(cfg), scene=scene,
-                rng=rng.bit_generator.state,
-                arena_rng=arena.rng.bit_generator.state, torch_rng=torch.get_rng_state())
-    write_atomic(path, lambda f: torch.save(ckpt, f))
 
 
 def snapshot_path(out, pct):
@@ -785,36 +847,27 @@ def load_checkpoint(path, device="cpu"):
     return torch.load(path, map_location=device, weights_only=True)
 
 
-def load_policy(path):
-    """The trained agent of a model.pt: (config, actor-critic, observation normaliser)."""
-    ckpt = load_checkpoint(path)
-    cfg = Config(**ckpt["config"])
-    agent, _ = make_networks(cfg)
-    agent.load_state_dict(ckpt["agent"])
-    obs_rms = RunningMeanStd(OBS_DIM)
-    obs_rms.load_state_dict(ckpt["obs_rms"])
-    return cfg, scene_from_dict(ckpt["scene"]), agent, obs_rms
-
-
 def scene_from_dict(d):
     """A Scene from dataclasses.asdict(scene): the checkpoint keeps the layout it trained on."""
     as_tuples = lambda x: tuple(map(as_tuples, x)) if isinstance(x, (list, tuple)) else x
     return Scene(**{k: as_tuples(v) for k, v in d.items()})
 
 
-def write_metrics(path, rows):
-    lines = [",".join(METRICS)] + [",".join(f"{row[k]:.6g}" for k in METRICS) for row in rows]
-    write_atomic(path, lambda f: f.write(("\n".join(lines) + "\n").encode()))
+def metrics_line(row):
+    """One line of metrics.csv; None gives the header."""
+    return ",".join(METRICS if row is None else (f"{row[k]:.6g}" for k in METRICS)) + "\n"
 
 
 def read_metrics(path):
-    """metrics.csv as a list of dicts of floats ([] if there is no such file)."""
+    """metrics.csv as a list of dicts of floats ([] if there is no such file). A last line cut
+    short by a crash is left out."""
     if not os.path.isfile(path):
         return []
     with open(path) as f:
-        header, *lines = f.read().split()
+        header, *lines = f.read().split("\n")
     names = header.split(",")
-    return [dict(zip(names, map(float, line.split(",")))) for line in lines]
+    return [dict(zip(names, map(float, line.split(",")))) for line in lines
+            if line.count(",") == len(names) - 1 and not line.endswith(",")]
 
 
 def solved_at(rows, threshold=SOLVED_RETURN):
@@ -828,8 +881,7 @@ def solved_at(rows, threshold=SOLVED_RETURN):
 
 def check_finite(name, value, step):
     if not math.isfinite(value):
-        raise FloatingPointError(f"{name} is {value} at step {step:,}; training stopped. "
-                                 "model.pt holds the last good iteration.")
+        raise FloatingPointError(f"{name} is {value} at step {step:,}; training stopped.")
     return value
 
 
@@ -862,55 +914,28 @@ def progress_line(row, total):
                    f"success {row['success_rate']:4.0%} | ETA {eta:4.0f} s")
 
 
-def plot_curves(rows, path, title):
-    """curves.png: environment cumulative reward and episode length against steps, as the
-    paper's Figs. 3, 4, 7 and 8 (means over the last 100 finished episodes)."""
-    plt = pyplot()
-    fig, (ax_r, ax_l) = plt.subplots(1, 2, figsize=(10, 3.6))
-    steps = np.array([r["global_step"] for r in rows])
-    for ax, key, label in ((ax_r, "return_mean", "environment cumulative reward"),
-                           (ax_l, "ep_len_mean", "episode length (decisions)")):
-        ax.plot(steps, [r[key] for r in rows], color="tab:blue")
-        ax.set(xlabel="steps (decisions)", ylabel=label)
-        ax.xaxis.set_major_formatter(lambda x, _: f"{x / 1e3:g}k")
-        ax.grid(alpha=0.3)
-    ax_r.axhline(4.8, color="0.5", ls=":", lw=1, label="4.8, the paper's 'solved'")
-    ax_r.legend(loc="lower right", fontsize=8)
-    fig.suptitle(f"{title}: means over the last {EPISODE_WINDOW} finished episodes "
-                 "(fewer before the first 100)", fontsize=10)
-    save_figure(fig, path, dpi=110)
-
-
-def pyplot():
-    """matplotlib's pyplot on the headless Agg backend."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    return plt
-
-
-def save_figure(fig, path, dpi=110):
-    fig.tight_layout()
-    write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=dpi))
-    pyplot().close(fig)
-
-
-def draw_paths(ax, result):
-    """An evaluation's paths on its scene: green reached the target, purple was truncated."""
-    draw_scene(ax, result["scene"])
-    for p, ok in zip(result["paths"], result["success"]):
-        ax.plot(p[:, 0], p[:, 1], lw=0.9, alpha=0.7, color="tab:green" if ok else "tab:purple")
-
-
 # =============================================================================================
-# Evaluation: the deterministic policy (the paper's Figs. 5-6 when rendered)
+# Evaluation and figures: the deterministic policy, the paper's Figs. 1 and 3-8
 # =============================================================================================
+
+def load_policy(path):
+    """A trained model.pt: (config, scene, actor-critic, RND, observation normaliser)."""
+    ckpt = load_checkpoint(path)
+    cfg = Config(**ckpt["config"])
+    agent, rnd = make_networks(cfg)
+    agent.load_state_dict(ckpt["agent"])
+    rnd.load_state_dict(ckpt["rnd"])
+    obs_rms = RunningMeanStd(OBS_DIM)
+    obs_rms.load_state_dict(ckpt["obs_rms"])
+    return cfg, scene_from_dict(ckpt["scene"]), agent, rnd, obs_rms
+
 
 def evaluate(model_path, episodes=100, render=None, seed=0):
     """Runs the mean action of a trained policy for `episodes` episodes (one per env copy) with
-    the saved observation normalisation. Returns success rate, mean steps to the target of the
-    successful episodes, and the trajectories; `render` is a PNG path for a top view of them."""
-    cfg, scene, agent, obs_rms = load_policy(model_path)
+    the saved observation normalisation. Returns a dict: success_rate, mean_steps (to the
+    target, over the successful episodes), paths (one (steps, 2) array per episode), success
+    (a boolean per episode) and scene. `render` is a PNG path for a top view of the paths."""
+    cfg, scene, agent, _, obs_rms = load_policy(model_path)
     arena = AGVArena(scene, episodes, seed=seed)
     obs, _ = arena.reset()
     paths, running = [[p] for p in arena.positions], np.ones(episodes, bool)
@@ -934,225 +959,12 @@ def evaluate(model_path, episodes=100, render=None, seed=0):
     return result
 
 
-def plot_trajectories(result, path, title):
-    plt = pyplot()
-    fig, ax = plt.subplots(figsize=(5.2, 5.6))
-    draw_paths(ax, result)
-    ax.plot([], [], color="tab:green", label="reached the target")
-    ax.plot([], [], color="tab:purple", label="truncated at MaxStep")
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2, fontsize=7)
-    ax.set_title(title, fontsize=9)
-    save_figure(fig, path, dpi=110)
-
-
-# =============================================================================================
-# The study: PPO against RND-PPO over seeds (the paper's Section IV, with statistics)
-# =============================================================================================
-
-ALGOS = ("ppo", "rnd_ppo")
-COLOURS = {"ppo": "tab:orange", "rnd_ppo": "tab:blue"}
-# Section IV: steps at which each single run of the paper first reached a return of about 4.8
-# (None: PPO never did within 1M steps in complex_dynamic).
-PAPER_STEPS = {"simple_static": {"rnd_ppo": 0.18e6, "ppo": 0.39e6},
-               "simple_dynamic": {"rnd_ppo": 0.18e6, "ppo": 0.52e6},
-               "complex_static": {"rnd_ppo": 0.20e6, "ppo": 0.34e6},
-               "complex_dynamic": {"rnd_ppo": 0.24e6, "ppo": None}}
-STUDY_STEPS = 1_000_000   # the paper's budget per run
-
-
-def run_dir(cfg):
-    return cfg.out or os.path.join("runs", f"{cfg.scene}__{cfg.algo}__s{cfg.seed}")
-
-
-def run_status(cfg):
-    """'done', 'partial' (same settings, resumable) or 'new': may a study reuse this run?"""
-    out = run_dir(cfg)
-    try:
-        with open(os.path.join(out, "config.json")) as f:
-            same = json.load(f) == dataclasses.asdict(cfg)
-    except (OSError, ValueError):
-        return "new"
-    if not same or not os.path.exists(os.path.join(out, "model.pt")):
-        return "new"
-    rows = read_metrics(os.path.join(out, "metrics.csv"))
-    return "done" if rows and rows[-1]["global_step"] >= cfg.total_timesteps else "partial"
-
-
-def run_all(cfgs, jobs):
-    """Trains every config that is not done yet, `jobs` runs at a time, each in a process of
-    its own; a partial run resumes. Ctrl-C reaches the runs too: each saves, then this raises."""
-    queue = [c for c in cfgs if run_status(c) != "done"]
-    running = []
-    try:
-        while queue or running:
-            while queue and len(running) < jobs:
-                c = queue.pop(0)
-                args = ["--resume", os.path.join(run_dir(c), "model.pt")] \
-                    if run_status(c) == "partial" else \
-                    [f"--{f.name.replace('_', '-')}={getattr(c, f.name)}"
-                     for f in dataclasses.fields(Config)]
-                running.append((c, subprocess.Popen(
-                    [sys.executable, os.path.abspath(__file__), "--quiet"] + args)))
-            time.sleep(0.2)
-            for c, proc in list(running):
-                if proc.poll() is not None:
-                    running.remove((c, proc))
-                    if proc.returncode != 0:
-                        raise RuntimeError(f"run {run_dir(c)} failed (exit {proc.returncode})")
-    except KeyboardInterrupt:
-        for _, proc in running:
-            proc.wait()
-        raise
-
-
-def study_tag(cfg):
-    """'' for the study's own settings (the defaults, STUDY_STEPS steps), else the settings that
-    differ, e.g. '__beta2.0': a study with other settings keeps its runs and figures apart."""
-    reference = Config(total_timesteps=STUDY_STEPS)
-    return "".join(f"__{f.name}{getattr(cfg, f.name)}" for f in dataclasses.fields(Config)
-                   if f.name not in ("scene", "algo", "seed", "out")
-                   and getattr(cfg, f.name) != getattr(reference, f.name))
-
-
-def study_runs(cfg, scene, seeds):
-    """The configs of one study: both algorithms on seeds 1..seeds, all else as in cfg."""
-    return {algo: [dataclasses.replace(cfg, scene=scene, algo=algo, seed=k, out=os.path.join(
-        "runs", f"{scene}__{algo}__s{k}{study_tag(cfg)}")) for k in range(1, seeds + 1)]
-        for algo in ALGOS}
-
-
-def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
-    """--compare: trains PPO and RND-PPO on the same seeds for each scene (reusing finished
-    runs), then draws figures/<scene>_curves.png and, for the complex scenes, the trajectory
-    and novelty figures (<scene><study_tag>_... for settings other than the study's)."""
-    for scene in scenes:
-        name, runs = scene + study_tag(cfg), study_runs(cfg, scene, seeds)
-        todo = [c for cs in runs.values() for c in cs if run_status(c) != "done"]
-        start = time.perf_counter()
-        run_all(todo, jobs)
-        if todo:   # the wall clock of a study that trained everything it shows
-            os.makedirs("runs", exist_ok=True)
-            with open(os.path.join("runs", f"study_{name}.json"), "w") as f:
-                json.dump({"wall_s": time.perf_counter() - start, "runs": len(todo),
-                           "jobs": jobs}, f)
-        os.makedirs(fig_dir, exist_ok=True)
-        metrics = {algo: [read_metrics(os.path.join(run_dir(c), "metrics.csv")) for c in cs]
-                   for algo, cs in runs.items()}
-        plot_study_curves(metrics, os.path.join(fig_dir, f"{name}_curves.png"),
-                          f"{name}: {seeds} seeds, {cfg.total_timesteps:,} steps each")
-        if scene.startswith("complex"):
-            plot_training_trajectories({a: run_dir(cs[0]) for a, cs in runs.items()},
-                                       os.path.join(fig_dir, f"{name}_trajectories.png"))
-            plot_novelty_maps(run_dir(runs["rnd_ppo"][0]),
-                              os.path.join(fig_dir, f"{name}_novelty.png"))
-        print(f"{scene}: {len(todo)} runs trained, {2 * seeds - len(todo)} reused; figures in "
-              f"{fig_dir}/", flush=True)
-
-
-def random_success(scene, episodes=100, seed=0):
-    """How often the untrained policy's noise, N(0, 1) forces clipped to [-1, 1], reaches the
-    target within MaxStep: how sparse a scene's reward is before any learning."""
-    arena = AGVArena(scene, episodes, seed=seed)
-    arena.reset()
-    rng = np.random.default_rng(seed)
-    running, hit = np.ones(episodes, bool), np.zeros(episodes, bool)
-    while running.any():
-        _, _, term, trunc, _ = arena.step(rng.normal(size=(episodes, 2)))
-        hit |= running & term
-        running &= ~(term | trunc)
-    return float(hit.mean())
-
-
-def study_rows(cfg, scene, seeds, eval_episodes=100):
-    """Results-table rows of a finished study (None if any of its runs is not done)."""
-    runs = study_runs(cfg, scene, seeds)
-    if any(run_status(c) != "done" for cs in runs.values() for c in cs):
-        return None
-    with open(os.path.join("runs", f"study_{scene}{study_tag(cfg)}.json")) as f:
-        timing = json.load(f)
-    rows = []
-    for algo, cs in runs.items():
-        metrics = [read_metrics(os.path.join(run_dir(c), "metrics.csv")) for c in cs]
-        rows.append(dict(scene=scene, algo=algo, solved=[solved_at(m) for m in metrics],
-                         seeds=seeds, budget=cfg.total_timesteps,
-                         paper=PAPER_STEPS.get(scene, {}).get(algo),
-                         final_return=np.mean([m[-1]["return_mean"] for m in metrics]),
-                         final_len=np.mean([m[-1]["ep_len_mean"] for m in metrics]),
-                         success=np.mean([cached_evaluation(run_dir(c), eval_episodes)
-                                          ["success_rate"] for c in cs]),
-                         wall_s=timing["wall_s"], jobs=timing["jobs"],
-                         random=random_success(scene, eval_episodes)))
-    return rows
-
-
-def cached_evaluation(out, episodes=100):
-    """Success rate of the deterministic policy over `episodes`, stored in eval.json beside
-    model.pt and recomputed only when the model has changed."""
-    path, model = os.path.join(out, "eval.json"), os.path.join(out, "model.pt")
-    step = load_checkpoint(model)["global_step"]
-    with contextlib.suppress(OSError, ValueError):
-        with open(path) as f:
-            saved = json.load(f)
-        if saved["global_step"] == step and saved["episodes"] == episodes:
-            return saved
-    result = evaluate(model, episodes)
-    saved = dict(global_step=step, episodes=episodes, success_rate=result["success_rate"],
-                 mean_steps=result["mean_steps"])
-    write_atomic(path, lambda f: f.write(json.dumps(saved).encode()))
-    return saved
-
-
-def plot_study_curves(metrics, path, title):
-    """Mean (line) and min-max over seeds (band) of return and episode length, per algorithm."""
-    plt = pyplot()
-    fig, (ax_r, ax_l) = plt.subplots(1, 2, figsize=(10, 3.8))
-    for algo, runs in metrics.items():
-        n = min(len(rows) for rows in runs)
-        steps = np.array([r["global_step"] for r in runs[0][:n]])
-        for ax, key in ((ax_r, "return_mean"), (ax_l, "ep_len_mean")):
-            y = np.array([[r[key] for r in rows[:n]] for rows in runs])
-            ok = ~np.isnan(y).any(0)   # once every seed has finished an episode
-            ax.plot(steps[ok], y[:, ok].mean(0), color=COLOURS[algo],
-                    label=f"{algo} (mean of {len(runs)})")
-            ax.fill_between(steps[ok], y[:, ok].min(0), y[:, ok].max(0), color=COLOURS[algo],
-                            alpha=0.2, lw=0, label="min-max over seeds")
-    ax_r.axhline(SOLVED_RETURN, color="0.5", ls=":", lw=1)
-    ax_r.set(ylabel="environment cumulative reward")
-    ax_l.set(ylabel="episode length (decisions)")
-    for ax in (ax_r, ax_l):
-        ax.set(xlabel="steps (decisions)")
-        ax.xaxis.set_major_formatter(lambda x, _: f"{x / 1e3:g}k")
-        ax.grid(alpha=0.3)
-    ax_l.legend(fontsize=8)
-    fig.suptitle(f"{title}; means over each run's last {EPISODE_WINDOW} episodes", fontsize=10)
-    save_figure(fig, path, dpi=110)
-
-
-def plot_training_trajectories(outs, path, episodes=6):
-    """The paper's Figs. 5-6: deterministic paths after 25, 50, 75 and 100 % of training."""
-    plt = pyplot()
-    fig, axes = plt.subplots(len(outs), 4, figsize=(14, 3.8 * len(outs)), squeeze=False)
-    for row, (algo, out) in zip(axes, outs.items()):
-        for ax, pct in zip(row, SNAPSHOTS + (100,)):
-            result = evaluate(snapshot_path(out, pct), episodes)
-            draw_paths(ax, result)
-            ax.set_title(f"{algo}, {pct} % of training: {result['success_rate']:.0%} reach",
-                         fontsize=9)
-    fig.suptitle("deterministic policy; green: reached the target, purple: truncated",
-                 fontsize=10)
-    save_figure(fig, path, dpi=90)
-
-
 def novelty(model_path, grid=40):
     """Eq. (3)'s r_i for the AGV at rest at each point of a grid over the arena (heading +z,
     the first target spot in view), with a checkpoint's RND and normaliser: where it is still
-    curious. Returns (xs, zs, r_i) with NaN inside shelves."""
-    ckpt = load_checkpoint(model_path)
-    cfg, scene = Config(**ckpt["config"]), scene_from_dict(ckpt["scene"])
-    rnd = RND(cfg.rnd_hidden, cfg.rnd_k)
-    rnd.load_state_dict(ckpt["rnd"])
-    obs_rms = RunningMeanStd(OBS_DIM)
-    obs_rms.load_state_dict(ckpt["obs_rms"])
+    curious. Returns (xs, zs, r_i, scene): the grid's x and z, r_i of shape (grid, grid) with
+    NaN inside shelves, and the checkpoint's scene."""
+    _, scene, _, rnd, obs_rms = load_policy(model_path)
     h = scene.side / 2 - AGV_RADIUS
     xs = zs = np.linspace(-h, h, grid)
     points = np.array([(x, z) for z in zs for x in xs])
@@ -1169,85 +981,42 @@ def novelty(model_path, grid=40):
     return xs, zs, np.where(inside, np.nan, r_i).reshape(grid, grid), scene
 
 
-def plot_novelty_maps(out, path):
-    plt = pyplot()
-    fig, axes = plt.subplots(1, 4, figsize=(15, 3.9))
-    for ax, pct in zip(axes, SNAPSHOTS + (100,)):
-        xs, zs, r_i, scene = novelty(snapshot_path(out, pct))
-        im = ax.imshow(r_i, origin="lower", extent=(xs[0], xs[-1], zs[0], zs[-1]), cmap="magma")
-        draw_scene(ax, scene)
-        for patch in ax.patches[:4]:
-            patch.set_alpha(0.3)
-        ax.set_title(f"r_i after {pct} % of training", fontsize=9)
-        fig.colorbar(im, ax=ax, fraction=0.046)
-    fig.suptitle(f"RND novelty r_i (Eq. 3) of the AGV at rest at each point, target at "
-                 f"{scene.targets[0]}; {os.path.basename(out)}", fontsize=10)
-    save_figure(fig, path, dpi=90)
-
-
-def results_markdown(table):
-    """The README's results table from compare()'s rows."""
-    lines = ["| scene | algo | steps to return 4.8: median (range), seeds that got there | "
-             "paper (one run) | final return | final episode length | deterministic success "
-             "(100 episodes) | random policy success | study wall clock |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for r in table:
-        got = [x[0] for x in r["solved"] if x]
-        steps = (f"{np.median(got) / 1e6:.2f}M ({min(got) / 1e6:.2f}-{max(got) / 1e6:.2f}M), "
-                 f"{len(got)}/{r['seeds']}") if got else \
-            f"not within {r['budget'] / 1e6:g}M, 0/{r['seeds']}"
-        paper = f"{r['paper'] / 1e6:.2f}M" if r.get("paper") else "not within 1M"
-        lines.append(f"| {r['scene']} | {r['algo']} | {steps} | {paper} | {r['final_return']:.2f} |"
-                     f" {r['final_len']:.0f} | {r['success']:.0%} | {r['random']:.0%} |"
-                     f" {r['wall_s'] / 60:.0f} min |")
-    return "\n".join(lines) + "\n"
-
-
-def write_readme_results(markdown, readme="README.md"):
-    """Replaces the block between the results markers of the README with `markdown`."""
-    start, end = "<!-- results:start -->", "<!-- results:end -->"
-    with open(readme) as f:
-        text = f.read()
-    if start not in text or end not in text:
-        raise ValueError(f"{readme} has no {start} ... {end} block for the results")
-    head, rest = text.split(start)
-    text = head + start + "\n" + markdown + end + rest.split(end, 1)[1]
-    write_atomic(readme, lambda f: f.write(text.encode()))
-
-
-# =============================================================================================
-# Benchmark and figures
-# =============================================================================================
-
-def benchmark_env(scene, num_envs, decisions=300, seed=0):
-    """Env steps per second (decisions x copies) under uniform random actions, obs included."""
-    arena = AGVArena(scene, num_envs, seed=seed)
-    arena.reset()
-    actions = np.random.default_rng(seed).uniform(-1, 1, (decisions, num_envs, 2))
-    start = time.perf_counter()
-    for a in actions:
-        arena.step(a)
-    return decisions * num_envs / (time.perf_counter() - start)
-
-
-def benchmark(cfg, train_steps=51_200):
-    """--benchmark: env steps/s at 1, 16 and 64 envs, then training steps/s of both algorithms
-    with the given settings (the defaults unless flags say otherwise)."""
-    import tempfile
+def pyplot():
+    """matplotlib's pyplot on the headless Agg backend (imported only when a figure is drawn)."""
     import matplotlib
-    print(f"machine: {os.cpu_count()} cores; torch {torch.__version__} on {cfg.torch_threads} "
-          f"thread(s), numpy {np.__version__}, pymunk {pymunk.version}, "
-          f"matplotlib {matplotlib.__version__}")
-    for n in (1, 16, 64):
-        print(f"  env    {cfg.scene}, num_envs={n:3d}, random actions: "
-              f"{benchmark_env(cfg.scene, n):9,.0f} env-steps/s")
-    for algo in ("rnd_ppo", "ppo"):
-        with tempfile.TemporaryDirectory() as out:
-            run_cfg = dataclasses.replace(cfg, algo=algo, total_timesteps=train_steps, out=out)
-            train(run_cfg, quiet=True)
-            row = read_metrics(os.path.join(out, "metrics.csv"))[-1]
-        print(f"  train  {algo:7s} {cfg.scene}, {cfg.num_envs} envs x {cfg.num_steps} steps, "
-              f"{row['global_step']:,.0f} steps: {row['sps']:9,.0f} training steps/s")
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def save_figure(fig, path, dpi=110):
+    fig.tight_layout()
+    write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=dpi))
+    pyplot().close(fig)
+
+
+def steps_axis(ax):
+    ax.set(xlabel="steps (decisions)")
+    ax.xaxis.set_major_formatter(lambda x, _: f"{x / 1e3:g}k")
+    ax.grid(alpha=0.3)
+
+
+def plot_curves(rows, path, title):
+    """curves.png: environment cumulative reward and episode length against steps, as the
+    paper's Figs. 3, 4, 7 and 8 (means over the last 100 finished episodes)."""
+    fig, (ax_r, ax_l) = pyplot().subplots(1, 2, figsize=(10, 3.6))
+    steps = np.array([r["global_step"] for r in rows])
+    for ax, key, label in ((ax_r, "return_mean", "environment cumulative reward"),
+                           (ax_l, "ep_len_mean", "episode length (decisions)")):
+        ax.plot(steps, [r[key] for r in rows], color="tab:blue")
+        ax.set(ylabel=label)
+        steps_axis(ax)
+    ax_r.axhline(SOLVED_RETURN, color="0.5", ls=":", lw=1,
+                 label=f"{SOLVED_RETURN}, the paper's 'solved'")
+    ax_r.legend(loc="lower right", fontsize=8)
+    fig.suptitle(f"{title}: means over the last {EPISODE_WINDOW} finished episodes "
+                 f"(fewer before the first {EPISODE_WINDOW})", fontsize=10)
+    save_figure(fig, path, dpi=110)
 
 
 def draw_scene(ax, scene, target=None):
@@ -1265,15 +1034,31 @@ def draw_scene(ax, scene, target=None):
     ax.set(xlim=(-h, h), ylim=(-h, h), aspect="equal", xlabel="x (m)", ylabel="z (m)")
 
 
+def draw_paths(ax, result):
+    """An evaluation's paths on its scene: green reached the target, purple was truncated."""
+    draw_scene(ax, result["scene"])
+    for p, ok in zip(result["paths"], result["success"]):
+        ax.plot(p[:, 0], p[:, 1], lw=0.9, alpha=0.7, color="tab:green" if ok else "tab:purple")
+
+
+def plot_trajectories(result, path, title):
+    fig, ax = pyplot().subplots(figsize=(5.2, 5.6))
+    draw_paths(ax, result)
+    ax.plot([], [], color="tab:green", label="reached the target")
+    ax.plot([], [], color="tab:purple", label="truncated at MaxStep")
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2, fontsize=7)
+    ax.set_title(title, fontsize=9)
+    save_figure(fig, path, dpi=110)
+
+
 def plot_scenes(out_dir="figures", seed=0):
     """figures/scene_<name>.png for every scene in SCENES: the layout and the 17 rays at start."""
-    plt = pyplot()
     os.makedirs(out_dir, exist_ok=True)
     paths = []
     for scene in SCENES.values():
         arena = AGVArena(scene, seed=seed)
         obs, _ = arena.reset()
-        fig, ax = plt.subplots(figsize=(5.2, 6.0))
+        fig, ax = pyplot().subplots(figsize=(5.2, 6.0))
         draw_scene(ax, scene, arena.target_positions[0])
         rays = obs[0, 8:].reshape(NUM_RAYS, RAY_FEATURES)
         for k, angle in enumerate(arena.headings[0] + RAY_OFFSETS):
@@ -1293,48 +1078,304 @@ def plot_scenes(out_dir="figures", seed=0):
     return paths
 
 
+def plot_novelty_maps(out, path):
+    """Eq. (3)'s r_i over the arena after 25, 50, 75 and 100 % of a run's training."""
+    fig, axes = pyplot().subplots(1, 4, figsize=(15, 3.9))
+    for ax, pct in zip(axes, SNAPSHOTS + (100,)):
+        xs, zs, r_i, scene = novelty(snapshot_path(out, pct))
+        im = ax.imshow(r_i, origin="lower", extent=(xs[0], xs[-1], zs[0], zs[-1]), cmap="magma")
+        draw_scene(ax, scene)
+        for patch in ax.patches[:4]:
+            patch.set_alpha(0.3)
+        ax.set_title(f"r_i after {pct} % of training", fontsize=9)
+        fig.colorbar(im, ax=ax, fraction=0.046)
+    fig.suptitle(f"RND novelty r_i (Eq. 3) of the AGV at rest at each point, target at "
+                 f"{scene.targets[0]}; {os.path.basename(out)}", fontsize=10)
+    save_figure(fig, path, dpi=90)
+
+
+def plot_study_curves(metrics, path, title):
+    """Mean (line) and min-max over seeds (band) of return and episode length, per algorithm."""
+    fig, (ax_r, ax_l) = pyplot().subplots(1, 2, figsize=(10, 3.8))
+    for algo, runs in metrics.items():
+        n = min(len(rows) for rows in runs)
+        steps = np.array([r["global_step"] for r in runs[0][:n]])
+        for ax, key in ((ax_r, "return_mean"), (ax_l, "ep_len_mean")):
+            y = np.array([[r[key] for r in rows[:n]] for rows in runs])
+            ok = ~np.isnan(y).any(0)   # once every seed has finished an episode
+            ax.plot(steps[ok], y[:, ok].mean(0), color=COLOURS[algo],
+                    label=f"{algo} (mean of {len(runs)})")
+            ax.fill_between(steps[ok], y[:, ok].min(0), y[:, ok].max(0), color=COLOURS[algo],
+                            alpha=0.2, lw=0, label="min-max over seeds")
+    ax_r.axhline(SOLVED_RETURN, color="0.5", ls=":", lw=1)
+    ax_r.set(ylabel="environment cumulative reward")
+    ax_l.set(ylabel="episode length (decisions)")
+    steps_axis(ax_r)
+    steps_axis(ax_l)
+    ax_l.legend(fontsize=8)
+    fig.suptitle(f"{title}; means over each run's last {EPISODE_WINDOW} episodes", fontsize=10)
+    save_figure(fig, path, dpi=110)
+
+
+def plot_training_trajectories(outs, path, episodes=6):
+    """The paper's Figs. 5-6: deterministic paths after 25, 50, 75 and 100 % of training."""
+    fig, axes = pyplot().subplots(len(outs), 4, figsize=(14, 3.8 * len(outs)), squeeze=False)
+    for row, (algo, out) in zip(axes, outs.items()):
+        for ax, pct in zip(row, SNAPSHOTS + (100,)):
+            result = evaluate(snapshot_path(out, pct), episodes)
+            draw_paths(ax, result)
+            ax.set_title(f"{algo}, {pct} % of training: {result['success_rate']:.0%} reach",
+                         fontsize=9)
+    fig.suptitle("deterministic policy; green: reached the target, purple: truncated",
+                 fontsize=10)
+    save_figure(fig, path, dpi=90)
+
+
+# =============================================================================================
+# The study: PPO against RND-PPO over seeds (the paper's Section IV, with statistics)
+# =============================================================================================
+
+ALGOS = ("ppo", "rnd_ppo")
+COLOURS = {"ppo": "tab:orange", "rnd_ppo": "tab:blue"}
+# Section IV: steps at which each single run of the paper first reached a return of about 4.8
+# (None: PPO never did within 1M steps in complex_dynamic).
+PAPER_STEPS = {"simple_static": {"rnd_ppo": 0.18e6, "ppo": 0.39e6},
+               "simple_dynamic": {"rnd_ppo": 0.18e6, "ppo": 0.52e6},
+               "complex_static": {"rnd_ppo": 0.20e6, "ppo": 0.34e6},
+               "complex_dynamic": {"rnd_ppo": 0.24e6, "ppo": None}}
+STUDY_STEPS = 1_000_000   # the paper's budget per run
+
+
+def study_tag(cfg):
+    """'' for the study's own settings (the defaults, STUDY_STEPS steps), else the settings that
+    differ, e.g. '__beta2.0': a study with other settings keeps its runs and figures apart."""
+    reference = Config(total_timesteps=STUDY_STEPS)
+    return "".join(f"__{f.name}{getattr(cfg, f.name)}" for f in dataclasses.fields(Config)
+                   if f.name not in ("scene", "algo", "seed", "out")
+                   and getattr(cfg, f.name) != getattr(reference, f.name))
+
+
+def study_runs(cfg, scene, seeds):
+    """The configs of one study: both algorithms on seeds 1..seeds, all else as in cfg."""
+    return {algo: [dataclasses.replace(cfg, scene=scene, algo=algo, seed=k, out=os.path.join(
+        "runs", f"{scene}__{algo}__s{k}{study_tag(cfg)}")) for k in range(1, seeds + 1)]
+        for algo in ALGOS}
+
+
+def run_status(cfg):
+    """'done', 'partial' (same settings, resumable) or 'new': may a study reuse this run?"""
+    out = run_dir(cfg)
+    try:
+        with open(os.path.join(out, "config.json")) as f:
+            same = json.load(f) == dataclasses.asdict(cfg)
+    except (OSError, ValueError):
+        return "new"
+    if not same or not os.path.exists(snapshot_path(out, 100)):
+        return "new"
+    rows = read_metrics(os.path.join(out, "metrics.csv"))
+    return "done" if rows and rows[-1]["global_step"] >= cfg.total_timesteps else "partial"
+
+
+def evaluation(out, episodes=100):
+    """The deterministic policy's success rate over `episodes`, kept in eval.json beside
+    model.pt (a fresh run in the same directory deletes it)."""
+    path = os.path.join(out, "eval.json")
+    if not os.path.exists(path):
+        rate = evaluate(snapshot_path(out, 100), episodes)["success_rate"]
+        write_atomic(path, lambda f: f.write(json.dumps({"success_rate": rate}).encode()))
+    with open(path) as f:
+        return json.load(f)["success_rate"]
+
+
+def study_worker(stop):
+    """A process of the study's pool. Ctrl-C reaches every process: train() handles it itself
+    (finish the iteration, save), and `stop` tells the runs still queued not to start."""
+    global STUDY_STOP
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    STUDY_STOP = stop
+
+
+def study_job(cfg):
+    if not STUDY_STOP.is_set():
+        resume = snapshot_path(run_dir(cfg), 100) if run_status(cfg) == "partial" else None
+        evaluation(train(cfg, resume=resume, quiet=True))
+
+
+def run_all(cfgs, jobs):
+    """Trains (or resumes) every config, `jobs` runs at a time, each evaluated once at its end."""
+    context = multiprocessing.get_context("spawn")   # fresh processes: no torch state shared
+    stop = context.Event()
+    with ProcessPoolExecutor(jobs, context, initializer=study_worker, initargs=(stop,)) as pool:
+        futures = [pool.submit(study_job, cfg) for cfg in cfgs]
+        try:
+            for future in as_completed(futures):
+                future.result()
+        except KeyboardInterrupt:
+            stop.set()
+            raise
+
+
+def random_success(scene, episodes=100, seed=0):
+    """How often the untrained policy's noise, N(0, 1) forces clipped to [-1, 1], reaches the
+    target within MaxStep: how sparse a scene's reward is before any learning."""
+    arena, rng = AGVArena(scene, episodes, seed=seed), np.random.default_rng(seed)
+    arena.reset()
+    running, hit = np.ones(episodes, bool), np.zeros(episodes, bool)
+    while running.any():
+        _, _, term, trunc, _ = arena.step(rng.normal(size=(episodes, 2)))
+        hit |= running & term
+        running &= ~(term | trunc)
+    return float(hit.mean())
+
+
+def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
+    """--compare: trains PPO and RND-PPO on seeds 1..seeds of each scene (reusing finished
+    runs, resuming partial ones), draws figures/<scene>_curves.png and, for the complex scenes,
+    the trajectory and novelty figures, and returns the rows of the results table."""
+    runs = {scene: study_runs(cfg, scene, seeds) for scene in scenes}
+    todo = [c for r in runs.values() for cs in r.values() for c in cs if run_status(c) != "done"]
+    run_all(todo, jobs)
+    os.makedirs(fig_dir, exist_ok=True)
+    table = []
+    for scene, by_algo in runs.items():
+        name, random = scene + study_tag(cfg), random_success(scene)
+        metrics = {algo: [read_metrics(os.path.join(run_dir(c), "metrics.csv")) for c in cs]
+                   for algo, cs in by_algo.items()}
+        plot_study_curves(metrics, os.path.join(fig_dir, f"{name}_curves.png"),
+                          f"{name}: {seeds} seeds, {cfg.total_timesteps:,} steps each")
+        if scene.startswith("complex"):
+            plot_training_trajectories({a: run_dir(cs[0]) for a, cs in by_algo.items()},
+                                       os.path.join(fig_dir, f"{name}_trajectories.png"))
+            plot_novelty_maps(run_dir(by_algo["rnd_ppo"][0]),
+                              os.path.join(fig_dir, f"{name}_novelty.png"))
+        for algo, ms in metrics.items():
+            table.append(dict(scene=scene, algo=algo, solved=[solved_at(m) for m in ms],
+                              seeds=seeds, budget=cfg.total_timesteps, random=random,
+                              paper=PAPER_STEPS.get(scene, {}).get(algo),
+                              final_return=np.mean([m[-1]["return_mean"] for m in ms]),
+                              final_len=np.mean([m[-1]["ep_len_mean"] for m in ms]),
+                              success=np.mean([evaluation(run_dir(c)) for c in by_algo[algo]])))
+        trained = sum(c in todo for cs in by_algo.values() for c in cs)
+        print(f"{scene}: {trained} runs trained, {2 * seeds - trained} reused; figures in "
+              f"{fig_dir}/", flush=True)
+    return table
+
+
+def results_markdown(table):
+    """The README's results table from compare()'s rows."""
+    lines = ["| scene | algo | steps to return 4.8: median (range), seeds that got there | "
+             "paper (one run) | final return | final episode length | deterministic success "
+             "(100 episodes) | random policy success |", "| --- " * 8 + "|"]
+    for r in table:
+        got = [x[0] for x in r["solved"] if x]
+        steps = (f"{np.median(got) / 1e6:.2f}M ({min(got) / 1e6:.2f}-{max(got) / 1e6:.2f}M), "
+                 f"{len(got)}/{r['seeds']}") if got else \
+            f"not within {r['budget'] / 1e6:g}M, 0/{r['seeds']}"
+        paper = f"{r['paper'] / 1e6:.2f}M" if r.get("paper") else "not within 1M"
+        lines.append(f"| {r['scene']} | {r['algo']} | {steps} | {paper} | {r['final_return']:.2f} |"
+                     f" {r['final_len']:.0f} | {r['success']:.0%} | {r['random']:.0%} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_readme_results(markdown, readme="README.md"):
+    """Replaces the block between the results markers of the README with `markdown`."""
+    start, end = "<!-- results:start -->", "<!-- results:end -->"
+    with open(readme) as f:
+        text = f.read()
+    if start not in text or end not in text:
+        raise ValueError(f"{readme} has no {start} ... {end} block for the results")
+    head, rest = text.split(start)
+    text = head + start + "\n" + markdown + end + rest.split(end, 1)[1]
+    write_atomic(readme, lambda f: f.write(text.encode()))
+
+
+# =============================================================================================
+# Benchmark
+# =============================================================================================
+
+def benchmark_env(scene, num_envs, decisions=300, seed=0):
+    """Env steps per second (decisions x copies) under uniform random actions, obs included."""
+    arena = AGVArena(scene, num_envs, seed=seed)
+    arena.reset()
+    actions = np.random.default_rng(seed).uniform(-1, 1, (decisions, num_envs, 2))
+    start = time.perf_counter()
+    for a in actions:
+        arena.step(a)
+    return decisions * num_envs / (time.perf_counter() - start)
+
+
+def benchmark(cfg, train_steps=51_200):
+    """--benchmark: env steps/s at 1, 16 and 64 envs, then training steps/s of both algorithms
+    with the given settings (the defaults unless flags say otherwise)."""
+    import matplotlib
+    print(f"machine: {os.cpu_count()} cores; torch {torch.__version__} on {cfg.torch_threads} "
+          f"thread(s), numpy {np.__version__}, pymunk {pymunk.version}, "
+          f"matplotlib {matplotlib.__version__}")
+    for n in (1, 16, 64):
+        print(f"  env    {cfg.scene}, num_envs={n:3d}, random actions: "
+              f"{benchmark_env(cfg.scene, n):9,.0f} env-steps/s")
+    for algo in ("rnd_ppo", "ppo"):
+        with tempfile.TemporaryDirectory() as out:
+            run_cfg = dataclasses.replace(cfg, algo=algo, total_timesteps=train_steps, out=out)
+            train(run_cfg, quiet=True)
+            row = read_metrics(os.path.join(out, "metrics.csv"))[-1]
+        print(f"  train  {algo:7s} {cfg.scene}, {cfg.num_envs} envs x {cfg.num_steps} steps, "
+              f"{row['global_step']:,.0f} steps: {row['sps']:9,.0f} training steps/s")
+
+
 # =============================================================================================
 # Command line
 # =============================================================================================
 
+EXAMPLES = """examples:
+  python rnd_ppo_agv.py --scene simple_static         # train RND-PPO (--algo ppo: baseline)
+  python rnd_ppo_agv.py --eval runs/simple_static__rnd_ppo__s1/model.pt --render
+  python rnd_ppo_agv.py --compare --scene all --seeds 5   # the study of the README
+  python rnd_ppo_agv.py --benchmark                   # env and training steps per second
+  python rnd_ppo_agv.py --plot-scenes                 # figures/scene_<name>.png"""
+
+
 def build_parser():
     parser = argparse.ArgumentParser(
-        description=__doc__.split("\n")[0] + " Trains RND-PPO (or the PPO baseline) on a "
-        "warehouse scene unless another action is given.",
-        epilog="examples:\n" + __doc__.split("Run:\n")[1].rstrip(),
-        formatter_class=argparse.RawDescriptionHelpFormatter)
+        description="RND-PPO for AGV path planning (arXiv 2404.12594). Trains RND-PPO (or the "
+        "PPO baseline) on a warehouse scene unless another action is given.",
+        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     settings = parser.add_argument_group("settings of a run (the Config fields)")
     for field in dataclasses.fields(Config):   # one flag per Config field; only given ones
-        help = field.metadata["help"]               # are set, so --resume can tell them apart
+        text = field.metadata["help"]          # are set, so --resume can tell them apart
         if field.name == "scene":
-            help += f" ({', '.join(SCENES)})"
+            text += f" ({', '.join(SCENES)})"
+        kind = type(field.default)
         settings.add_argument("--" + field.name.replace("_", "-"), dest=field.name,
-                            type={"int": int, "float": float, "str": str}[field.type],
-                            default=argparse.SUPPRESS, help=f"{help} (default: {field.default})")
-    actions = parser.add_argument_group("what to do (default: train)")
-    actions.add_argument("--quiet", action="store_true", help="no progress lines")
+                              default=argparse.SUPPRESS, help=f"{text} (default: {field.default})",
+                              **{"action": argparse.BooleanOptionalAction} if kind is bool else
+                              {"type": kind})
+    options = parser.add_argument_group("options of the actions")
+    options.add_argument("--quiet", action="store_true", help="no progress lines")
+    options.add_argument("--episodes", type=int, default=100,
+                         help="episodes for --eval (default: 100)")
+    options.add_argument("--render", action="store_true",
+                         help="with --eval: save a top view of the trajectories next to model.pt")
+    options.add_argument("--seeds", type=int, default=5,
+                         help="seeds per algorithm for --compare (default: 5)")
+    options.add_argument("--jobs", type=int, default=2, help="runs trained at a time by "
+                         "--compare (default: 2, the fastest on 2 cores)")
+    group = parser.add_argument_group("what to do (one of these; default: train)")
+    actions = group.add_mutually_exclusive_group()
     actions.add_argument("--resume", metavar="MODEL_PT",
-                        help="continue the run saved in this model.pt (its settings are kept; "
-                             "--total-timesteps may extend it)")
+                         help="continue the run saved in this model.pt (its settings are kept; "
+                              "--total-timesteps may extend it)")
     actions.add_argument("--eval", metavar="MODEL_PT", help="evaluate this model.pt instead of "
-                        "training: the deterministic (mean) policy")
-    actions.add_argument("--episodes", type=int, default=100,
-                        help="episodes for --eval (default: 100)")
-    actions.add_argument("--render", action="store_true",
-                        help="with --eval: save a top view of the trajectories next to model.pt")
+                         "training: the deterministic (mean) policy")
     actions.add_argument("--compare", action="store_true",
-                        help="the study: train ppo and rnd_ppo on seeds 1..--seeds of --scene "
-                             "(or --scene all), reusing finished runs; write figures/ and, for "
-                             "the default settings, the README's results table (default budget "
-                             f"{STUDY_STEPS:,} steps)")
-    actions.add_argument("--seeds", type=int, default=5, help="seeds per algorithm for --compare "
-                        "(default: 5)")
-    actions.add_argument("--jobs", type=int, default=2, help="runs trained at a time by "
-                        "--compare (default: 2, the fastest on 2 cores)")
+                         help="the study: train ppo and rnd_ppo on seeds 1..--seeds of --scene "
+                              "(or --scene all), reusing finished runs; write figures/ and, for "
+                              "the default settings, the README's results table (default budget "
+                              f"{STUDY_STEPS:,} steps)")
     actions.add_argument("--benchmark", action="store_true",
-                        help="print env and training steps per second, then exit")
+                         help="print env and training steps per second, then exit")
     actions.add_argument("--plot-scenes", action="store_true",
-                        help="write figures/scene_<name>.png for every scene, then exit")
+                         help="write figures/scene_<name>.png for every scene, then exit")
     return parser
 
 
@@ -1349,13 +1390,11 @@ def study(given, seeds, jobs):
     cfg = Config(**{**given, "total_timesteps": given.get("total_timesteps", STUDY_STEPS)})
     for scene in scenes:
         validate(dataclasses.replace(cfg, scene=scene))
-    compare(cfg, scenes, seeds, jobs)
-    rows = [row for scene in SCENES for row in study_rows(cfg, scene, seeds) or []]
-    table = results_markdown(rows)
+    table = results_markdown(compare(cfg, scenes, seeds, jobs))
     tag = study_tag(cfg)
     write_atomic(os.path.join("figures", f"results{tag}.md"), lambda f: f.write(table.encode()))
-    if not tag and seeds == 5:   # the README shows the study of its own settings only
-        write_readme_results(table)
+    if not tag and seeds == 5 and len(scenes) == len(PAPER_STEPS):
+        write_readme_results(table)   # the README shows the study of its own settings only
     print(table)
 
 

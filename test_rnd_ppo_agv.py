@@ -1,12 +1,26 @@
-"""Tests for rnd_ppo_agv.py. Run: python -m pytest -q"""
+"""Tests for rnd_ppo_agv.py, in the file's order: a spec of what it promises.
+
+Run: python -m pytest -q (everything), or python -m pytest -q -m "not slow" (seconds).
+"""
+import dataclasses
 import math
 import os
+import signal
+import subprocess
+import sys
+import time
+import warnings
 
 import numpy as np
 import pymunk
 import pytest
+import torch
 
 import rnd_ppo_agv as agv
+
+with warnings.catch_warnings():   # the design card allows no pytest.ini to register it in
+    warnings.simplefilter("ignore", pytest.PytestUnknownMarkWarning)
+    slow = pytest.mark.slow       # deselect with -m "not slow"
 
 PAPER = {  # Section IV: start, target spots, MaxStep, arena side
     "simple_static": ((-5, -8), [(5, -1.5)], 2000, 20),
@@ -30,9 +44,9 @@ def drive_to_target(arena, gain=1.0):
     return np.clip(gain * gap, -1, 1)
 
 
-# ---------------------------------------------------------------------------------------------
-# 1-2. Scenes and shelves
-# ---------------------------------------------------------------------------------------------
+# =============================================================================================
+# Section II: scenes and shelves (Scene, SCENES)
+# =============================================================================================
 
 def test_scenes_match_the_paper():
     assert list(agv.SCENES) == list(PAPER)
@@ -124,18 +138,22 @@ def test_bad_user_scenes_are_refused():
         open_scene(targets=((9.8, 0.0),))
 
 
-# ---------------------------------------------------------------------------------------------
-# 3-5. Physics, targets, episodes, Eq. (2)
-# ---------------------------------------------------------------------------------------------
+# =============================================================================================
+# Section II: physics, targets, episodes and Eq. (2) (AGVArena.step)
+# =============================================================================================
 
-def test_agent_body_and_timing_constants():
-    arena = agv.AGVArena("simple_static")
-    body = arena.bodies[0]
-    assert body.mass == 1.0 and body.moment == math.inf
-    (circle,) = [s for s in body.shapes]
-    assert circle.radius == 0.5
-    assert agv.PHYSICS_DT == 0.02 and agv.DECISION_PERIOD == 5
-    assert 2.0 <= agv.TOP_SPEED <= 5.0
+def test_agent_is_a_1_kg_ball_of_radius_half_pushed_by_10_N_for_a_tenth_of_a_second():
+    # RollerBall's agent (mass 1, force multiplier 10) under ML-Agents' decision period (5
+    # physics steps of 0.02 s): one full-force decision from rest gives about 10 N / 1 kg x 0.1 s
+    # = 1 m/s, less what the damping takes (a 2 kg body would reach half of that).
+    arena = agv.AGVArena(open_scene(start=(0.0, 0.0), targets=((0.0, 8.0),)))
+    arena.reset()
+    arena.step([[1.0, 0.0]])
+    assert 0.85 < arena.velocities[0, 0] < 1.0
+    for _ in range(40):       # pushed into the wall at x = 10: it rests 0.5 m (+ skin) from it
+        arena.step([[1.0, 0.3]])
+    assert 10.0 - arena.positions[0, 0] == pytest.approx(0.5 + agv.CONTACT_SKIN, abs=0.01)
+    assert arena.bodies[0].angular_velocity == 0.0   # sliding along a wall does not spin it
 
 
 def test_full_force_reaches_top_speed_and_actions_are_clipped():
@@ -230,9 +248,9 @@ def test_touch_is_detected_within_a_decision():
     assert done
 
 
-# ---------------------------------------------------------------------------------------------
-# 6-7. Observation and ray casting
-# ---------------------------------------------------------------------------------------------
+# =============================================================================================
+# Section II: the 76-float observation and cast_rays
+# =============================================================================================
 
 def test_observation_layout_at_the_start():
     arena = agv.AGVArena(open_scene(targets=((0.0, 5.0),), ray_length=8.0))
@@ -323,9 +341,9 @@ def test_observed_rays_match_pymunk_along_random_trajectories():
                 assert rays[k, 3] == pytest.approx(min(d_ref / L, 1.0), abs=1e-4 / L)
 
 
-# ---------------------------------------------------------------------------------------------
-# 8-10. Vector API, determinism, bad input
-# ---------------------------------------------------------------------------------------------
+# =============================================================================================
+# Section II: the vector API, determinism and bad input (AGVArena)
+# =============================================================================================
 
 def test_vector_api_shapes_and_state_arrays():
     arena = agv.AGVArena("complex_dynamic", num_envs=5, seed=0)
@@ -383,33 +401,33 @@ def test_bad_input_is_refused():
         agv.AGVArena("simple_static", num_envs=0)
 
 
-# ---------------------------------------------------------------------------------------------
-# 11-12. Benchmark and scene figures (smoke tests: they run and write what they say)
-# ---------------------------------------------------------------------------------------------
+# =============================================================================================
+# Benchmark and figures
+# =============================================================================================
 
-def test_scene_pictures_are_written(tmp_path):
+def test_scene_pictures_show_each_layout(tmp_path):
+    import matplotlib.image
     paths = agv.plot_scenes(tmp_path)
     assert sorted(os.path.basename(p) for p in paths) == sorted(
         f"scene_{n}.png" for n in PAPER)
     for p in paths:
-        with open(p, "rb") as f:
-            assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+        img = matplotlib.image.imread(p)[..., :3]
+        assert img.shape[:2] == (660, 572)            # 5.2 x 6.0 inches at 110 dpi
+        near = lambda rgb: (np.abs(img - np.array(rgb)).max(-1) < 0.05).sum()
+        assert near((1.0, 0.0, 0.0)) > 50              # the red target spot and its ray
+        assert near((0.824, 0.706, 0.549)) > 500       # tan shelves
+        assert near((0.251, 0.251, 0.251)) > 2000      # dark walls
 
 
-def test_benchmark_counts_env_steps():
-    assert agv.benchmark_env("simple_static", 4, decisions=10) > 0
+def test_benchmark_counts_decisions_times_copies_per_second(monkeypatch):
+    clock = iter([100.0, 102.0])                       # the timed loop takes 2 "seconds"
+    monkeypatch.setattr(agv.time, "perf_counter", lambda: next(clock))
+    assert agv.benchmark_env("simple_static", 4, decisions=10) == 10 * 4 / 2.0
 
 
 # =============================================================================================
 # The learner: Section III and Algorithm 1
 # =============================================================================================
-import signal
-import subprocess
-import sys
-import time
-
-import torch
-
 TINY = dict(num_envs=4, num_steps=32, batch_size=64, warmup_steps=64, hidden=32, rnd_hidden=16,
             rnd_k=8)
 
@@ -510,20 +528,29 @@ def test_policy_samples_are_stored_unclipped():
     torch.testing.assert_close(logp, expected)
 
 
-def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
-    cfg = tiny_config(tmp_path, total_timesteps=4 * 32 * 2)
+def test_checkpoint_holds_exactly_what_training_ended_with(tmp_path, monkeypatch):
+    live = {}
+    real = agv.RunFiles.__init__
+
+    def keep_parts(self, cfg, parts, *args):   # the objects train() itself trains
+        live.update(parts)
+        real(self, cfg, parts, *args)
+    monkeypatch.setattr(agv.RunFiles, "__init__", keep_parts)
+    cfg = tiny_config(tmp_path, total_timesteps=64 + 2 * 128)
     out = agv.train(cfg, quiet=True)
-    ckpt = torch.load(os.path.join(out, "model.pt"), weights_only=True)
-    assert ckpt["global_step"] == 64 + 2 * 128 and ckpt["obs_rms"]["count"] > 64
-    cfg2, scene, agent, obs_rms = agv.load_policy(os.path.join(out, "model.pt"))
+    cfg2, scene, agent, rnd, obs_rms = agv.load_policy(os.path.join(out, "model.pt"))
     assert cfg2 == cfg and scene == agv.SCENES[cfg.scene]
-    ref = agv.ActorCritic(cfg.hidden, cfg.layers)
-    ref.load_state_dict(ckpt["agent"])
-    obs = agv.AGVArena(cfg.scene, 8, seed=3).reset()[0]
-    np.testing.assert_array_equal(obs_rms.mean, ckpt["obs_rms"]["mean"].numpy())
-    with torch.no_grad():
-        x = torch.as_tensor(obs_rms.normalise(obs))
-        assert torch.equal(agent.actor(x), ref.actor(x))
+    for loaded, trained in ((agent, live["agent"]), (rnd, live["rnd"])):
+        for (name, p), q in zip(loaded.state_dict().items(), trained.state_dict().values()):
+            assert torch.equal(p, q), name
+    np.testing.assert_array_equal(obs_rms.mean, live["obs_rms"].mean)
+    np.testing.assert_array_equal(obs_rms.var, live["obs_rms"].var)
+    ckpt = torch.load(os.path.join(out, "model.pt"), weights_only=True)
+    assert ckpt["global_step"] == 64 + 2 * 128
+    for name in ("opt", "rnd_opt"):   # the optimisers' moments too, for --resume
+        saved = ckpt[name]["state"]
+        for k, state in live[name].state_dict()["state"].items():
+            assert torch.equal(saved[k]["exp_avg"], state["exp_avg"])
     e1, e2 = (agv.evaluate(os.path.join(out, "model.pt"), episodes=3) for _ in range(2))
     for p1, p2 in zip(e1["paths"], e2["paths"]):
         np.testing.assert_array_equal(p1, p2)
@@ -533,7 +560,7 @@ def test_resume_continues_the_step_count_optimiser_and_normalisers(tmp_path):
     cfg = tiny_config(tmp_path, total_timesteps=64 + 2 * 128)
     out = agv.train(cfg, quiet=True)
     first = torch.load(os.path.join(out, "model.pt"), weights_only=True)
-    agv.train(agv.Config(**{**dataclasses_asdict(cfg), "total_timesteps": 64 + 4 * 128}),
+    agv.train(agv.Config(**{**dataclasses.asdict(cfg), "total_timesteps": 64 + 4 * 128}),
               resume=os.path.join(out, "model.pt"), quiet=True)
     second = torch.load(os.path.join(out, "model.pt"), weights_only=True)
     rows = agv.read_metrics(os.path.join(out, "metrics.csv"))
@@ -542,11 +569,6 @@ def test_resume_continues_the_step_count_optimiser_and_normalisers(tmp_path):
     adam_steps = lambda c: next(iter(c["opt"]["state"].values()))["step"].item()
     assert adam_steps(second) == adam_steps(first) + 2 * cfg.epochs * 2   # 2 minibatches/epoch
     assert second["obs_rms"]["count"] == pytest.approx(first["obs_rms"]["count"] + 2 * 128)
-
-
-def dataclasses_asdict(cfg):
-    import dataclasses
-    return dataclasses.asdict(cfg)
 
 
 def test_ppo_leaves_the_predictor_untouched_and_rnd_ppo_never_trains_f(tmp_path):
@@ -657,22 +679,23 @@ def test_cli_refuses_bad_settings_before_training(argv, message, capsys, tmp_pat
 def test_run_status_tells_done_partial_and_new(tmp_path, monkeypatch):
     cfg = tiny_config(tmp_path, total_timesteps=64 + 3 * 128)
     assert agv.run_status(cfg) == "new"
-    real = agv.save_checkpoint
+    real = agv.RunFiles.log
 
-    def save_then_ctrl_c(*args):   # one Ctrl-C arrives during the first iteration's saves
+    def log_then_ctrl_c(*args):   # one Ctrl-C arrives at the end of the first iteration
         real(*args)
-        if not hasattr(save_then_ctrl_c, "sent"):
-            save_then_ctrl_c.sent = os.kill(os.getpid(), signal.SIGINT)
-    monkeypatch.setattr(agv, "save_checkpoint", save_then_ctrl_c)
+        if not hasattr(log_then_ctrl_c, "sent"):
+            log_then_ctrl_c.sent = os.kill(os.getpid(), signal.SIGINT)
+    monkeypatch.setattr(agv.RunFiles, "log", log_then_ctrl_c)
     agv.train(cfg, quiet=True)
     assert agv.read_metrics(os.path.join(cfg.out, "metrics.csv"))[-1]["global_step"] == 64 + 128
     assert agv.run_status(cfg) == "partial"
-    monkeypatch.setattr(agv, "save_checkpoint", real)
+    monkeypatch.setattr(agv.RunFiles, "log", real)
     agv.train(cfg, resume=os.path.join(cfg.out, "model.pt"), quiet=True)
     assert agv.run_status(cfg) == "done"
-    assert agv.run_status(agv.dataclasses.replace(cfg, beta=0.3)) == "new"
+    assert agv.run_status(dataclasses.replace(cfg, beta=0.3)) == "new"
 
 
+@slow
 def test_compare_trains_both_algorithms_then_reuses_them(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     cfg = agv.Config(**{**TINY, "total_timesteps": 64 + 128})
@@ -681,13 +704,13 @@ def test_compare_trains_both_algorithms_then_reuses_them(tmp_path, monkeypatch, 
     tag = agv.study_tag(cfg)   # settings other than the study's: their own run directories
     assert tag.startswith("__total_timesteps192") and agv.study_tag(
         agv.Config(total_timesteps=agv.STUDY_STEPS)) == ""
-    models = [tmp_path / "runs" / f"simple_static__{a}__s1{tag}" / "model.pt" for a in agv.ALGOS]
-    stamps = [m.stat().st_mtime_ns for m in models]
+    runs = [tmp_path / "runs" / f"simple_static__{a}__s1{tag}" for a in agv.ALGOS]
+    stamps = [(r / "model.pt").stat().st_mtime_ns for r in runs]
+    assert all((r / "eval.json").exists() for r in runs)   # evaluated once, in the pool
     assert (tmp_path / "figures" / f"simple_static{tag}_curves.png").exists()
-    agv.compare(cfg, ["simple_static"], seeds=1, jobs=2)
+    rows = agv.compare(cfg, ["simple_static"], seeds=1, jobs=2)
     assert "0 runs trained, 2 reused" in capsys.readouterr().out
-    assert [m.stat().st_mtime_ns for m in models] == stamps
-    rows = agv.study_rows(cfg, "simple_static", seeds=1, eval_episodes=2)
+    assert [(r / "model.pt").stat().st_mtime_ns for r in runs] == stamps
     assert [r["algo"] for r in rows] == ["ppo", "rnd_ppo"]
     table = agv.results_markdown(rows)
     assert "| simple_static | ppo | not within" in table and "0.39M" in table
