@@ -1335,6 +1335,16 @@ EXAMPLES = """examples:
   python rnd_ppo_agv.py --plot-scenes                 # figures/scene_<name>.png"""
 
 
+def flag_options(field):
+    """argparse options of a Config field: the type of its default (a bool is --x/--no-x); not
+    given, it stays unset, so that --resume can tell the given flags from the saved ones."""
+    text = field.metadata["help"] + (f" ({', '.join(SCENES)})" if field.name == "scene" else "")
+    kind = {"action": argparse.BooleanOptionalAction} if isinstance(field.default, bool) else \
+        {"type": type(field.default)}
+    return dict(dest=field.name, default=argparse.SUPPRESS,
+                help=f"{text} (default: {field.default})", **kind)
+
+
 def build_parser():
     parser = argparse.ArgumentParser(
         description="RND-PPO for AGV path planning (arXiv 2404.12594). Trains RND-PPO (or the "
@@ -1342,14 +1352,7 @@ def build_parser():
         epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     settings = parser.add_argument_group("settings of a run (the Config fields)")
     for field in dataclasses.fields(Config):   # one flag per Config field; only given ones
-        text = field.metadata["help"]          # are set, so --resume can tell them apart
-        if field.name == "scene":
-            text += f" ({', '.join(SCENES)})"
-        kind = type(field.default)
-        settings.add_argument("--" + field.name.replace("_", "-"), dest=field.name,
-                              default=argparse.SUPPRESS, help=f"{text} (default: {field.default})",
-                              **{"action": argparse.BooleanOptionalAction} if kind is bool else
-                              {"type": kind})
+        settings.add_argument("--" + field.name.replace("_", "-"), **flag_options(field))
     options = parser.add_argument_group("options of the actions")
     options.add_argument("--quiet", action="store_true", help="no progress lines")
     options.add_argument("--episodes", type=int, default=100,

@@ -180,6 +180,7 @@ def test_one_decision_holds_the_force_for_five_physics_steps():
     assert arena.velocities[0, 0] == pytest.approx(v, rel=1e-9)
 
 
+@slow
 @pytest.mark.parametrize("name", ["simple_static", "complex_static"])
 def test_random_full_forces_never_leave_the_arena_or_enter_a_shelf(name):
     scene, n = agv.SCENES[name], 64
@@ -587,6 +588,7 @@ def test_ppo_leaves_the_predictor_untouched_and_rnd_ppo_never_trains_f(tmp_path)
                        if n.startswith("f_hat."))
 
 
+@slow
 def test_short_training_beats_a_random_policy(tmp_path, monkeypatch):
     # A small open room: the target is 7 m away in a straight line, MaxStep 200.
     room = agv.Scene("room", 10.0, (-2.5, -2.5), ((2.5, 2.5),), (), 200, 10.0)
@@ -634,6 +636,52 @@ def test_atomic_write_keeps_the_previous_file_on_a_crash(tmp_path):
     assert path.read_bytes() == b"complete"
 
 
+def test_metrics_are_appended_and_model_pt_is_written_every_k_iterations(tmp_path, monkeypatch):
+    monkeypatch.setattr(agv, "CHECKPOINT_EVERY", 3)
+    writes, texts, real_write, real_log = [], [], agv.write_atomic, agv.RunFiles.log
+    monkeypatch.setattr(agv, "write_atomic", lambda path, w: (writes.append(
+        os.path.basename(path)), real_write(path, w)))
+
+    def log_and_read(self, *args):
+        real_log(self, *args)
+        texts.append(open(self.metrics).read())
+    monkeypatch.setattr(agv.RunFiles, "log", log_and_read)
+    agv.train(tiny_config(tmp_path, total_timesteps=64 + 8 * 128), quiet=True)
+    assert len(texts) == 8 and all(b.startswith(a) for a, b in zip(texts, texts[1:]))
+    assert [len(x.splitlines()) for x in texts] == list(range(2, 10))   # header + one per row
+    assert writes.count("metrics.csv") == 1           # the header; rows are appended
+    assert writes.count("model.pt") == 3              # iterations 3 and 6, and the end (8)
+    assert [writes.count(f"model_{p}pct.pt") for p in agv.SNAPSHOTS] == [1, 1, 1]
+
+
+def test_a_crash_between_checkpoints_loses_no_row_on_resume(tmp_path, monkeypatch):
+    monkeypatch.setattr(agv, "CHECKPOINT_EVERY", 3)
+    real_log, real_exit = agv.RunFiles.log, agv.RunFiles.__exit__
+
+    def log_then_die(self, step, *args):   # like kill -9 after iteration 5: nothing saved
+        real_log(self, step, *args)
+        if self.iteration == 5:
+            raise RuntimeError("killed")
+    monkeypatch.setattr(agv.RunFiles, "log", log_then_die)
+    monkeypatch.setattr(agv.RunFiles, "__exit__", lambda self, *exc: False)
+    cfg = tiny_config(tmp_path, total_timesteps=64 + 8 * 128)
+    with pytest.raises(RuntimeError):
+        agv.train(cfg, quiet=True)
+    before = (tmp_path / "metrics.csv").read_text().splitlines()
+    assert len(before) == 1 + 5
+    assert torch.load(tmp_path / "model.pt", weights_only=True)["global_step"] == 64 + 3 * 128
+    with open(tmp_path / "metrics.csv", "a") as f:
+        f.write("1234,5.")                           # a row cut short mid-write
+    monkeypatch.setattr(agv.RunFiles, "log", real_log)
+    monkeypatch.setattr(agv.RunFiles, "__exit__", real_exit)
+    agv.train(cfg, resume=str(tmp_path / "model.pt"), quiet=True)
+    after = agv.read_metrics(tmp_path / "metrics.csv")
+    assert [r["global_step"] for r in after] == [64 + k * 128 for k in range(1, 9)]
+    assert (tmp_path / "metrics.csv").read_text().splitlines()[:4] == before[:4]   # kept as
+    # written up to the checkpoint; the rows after it were trained again
+
+
+@slow
 def test_ctrl_c_saves_everything_and_exits_cleanly(tmp_path):
     proc = subprocess.Popen([sys.executable, "rnd_ppo_agv.py", "--out", str(tmp_path),
                              "--total-timesteps", "10000000", "--num-envs", "4",
@@ -670,6 +718,25 @@ def test_cli_refuses_bad_settings_before_training(argv, message, capsys, tmp_pat
     assert e.value.code == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+
+
+def test_cli_actions_exclude_each_other(capsys):
+    with pytest.raises(SystemExit) as e:
+        agv.main(["--eval", "a/model.pt", "--compare"])
+    assert e.value.code == 2 and "not allowed with argument" in capsys.readouterr().err
+
+
+def test_flags_take_the_type_of_their_default():
+    args = agv.build_parser().parse_args(["--seed", "3", "--beta", "2", "--scene", "x"])
+    assert (args.seed, args.beta, args.scene) == (3, 2.0, "x")
+    assert type(args.seed) is int and type(args.beta) is float
+    assert "total_timesteps" not in args        # not given: --resume keeps the saved value
+
+    @dataclasses.dataclass
+    class WithSwitch:
+        render: bool = dataclasses.field(default=False, metadata={"help": "draw"})
+    (field,) = dataclasses.fields(WithSwitch)
+    assert agv.flag_options(field)["action"] is agv.argparse.BooleanOptionalAction
 
 
 # =============================================================================================
@@ -721,6 +788,7 @@ def test_compare_trains_both_algorithms_then_reuses_them(tmp_path, monkeypatch, 
     assert "old" not in text and table in text and text.startswith("intro") and "rest" in text
 
 
+@slow
 def test_training_snapshots_trajectories_and_novelty_map(tmp_path, monkeypatch):
     room = agv.Scene("room", 10.0, (-2.5, -2.5), ((2.5, 2.5),), ((-1.0, 0.0, 1.0, 1.0),), 40, 10.0)
     monkeypatch.setitem(agv.SCENES, "room", room)
@@ -749,6 +817,7 @@ QUICK_COMMANDS = [
 ]
 
 
+@slow
 def test_readme_quick_commands_run_as_written(tmp_path, monkeypatch, capsys):
     text = open(README).read()
     monkeypatch.chdir(tmp_path)
