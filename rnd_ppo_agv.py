@@ -38,6 +38,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 
 import numpy as np
 import pymunk
+import pymunk.batch
 import torch
 from torch import nn
 
@@ -306,6 +307,15 @@ class AGVArena:
             self.target_bodies.append(target)
         self._touched = np.zeros(n, dtype=bool)
         self.space.on_collision(AGV, TARGET, begin=self._on_touch)
+        # pymunk.batch reads or writes a field of every body of the space in one call, a row
+        # per body in the space's own order; _rows picks the AGVs' rows out of it.
+        order = pymunk.batch.Buffer()
+        pymunk.batch.get_space_bodies(self.space, pymunk.batch.BodyFields.BODY_ID, order)
+        order = list(memoryview(order.int_buf()).cast("P"))
+        self._rows = np.array([order.index(body.id) for body in self.bodies])
+        self._forces = np.zeros((len(order), 2))        # FORCE rows; targets and walls get 0
+        self._force_buffer, self._state_buffer = pymunk.batch.Buffer(), pymunk.batch.Buffer()
+        self._force_buffer.set_float_buf(self._forces)  # a view: writing _forces updates it
         self.target_positions = np.zeros((n, 2))
         self.headings = np.full(n, math.pi / 2)
         self.steps = np.zeros(n, dtype=np.int64)
@@ -324,13 +334,20 @@ class AGVArena:
         self._touched[arbiter.shapes[0].copy_index] = True
 
     # --- state readable as arrays (local x, z of each copy) ---------------------------------
+    def _state(self):
+        """Position and velocity of every AGV, (num_envs, 4), in one pymunk.batch call."""
+        self._state_buffer.clear()
+        pymunk.batch.get_space_bodies(self.space, pymunk.batch.BodyFields.POSITION |
+                                      pymunk.batch.BodyFields.VELOCITY, self._state_buffer)
+        return np.frombuffer(self._state_buffer.float_buf()).reshape(-1, 4)[self._rows]
+
     @property
     def positions(self):
-        return np.array([b.position for b in self.bodies]) - self.origins
+        return self._state()[:, :2] - self.origins
 
     @property
     def velocities(self):
-        return np.array([b.velocity for b in self.bodies])
+        return self._state()[:, 2:]
 
     def _reset_copies(self, idx):
         """Put the copies in idx back at the start, at rest, and draw their targets."""
@@ -353,7 +370,8 @@ class AGVArena:
 
     def _observe(self, idx):
         """The 76-float observations of the copies idx (the class docstring has the layout)."""
-        pos, vel, goal = self.positions[idx], self.velocities[idx], self.target_positions[idx]
+        state, goal = self._state()[idx], self.target_positions[idx]
+        pos, vel = state[:, :2] - self.origins[idx], state[:, 2:]
         n, y = len(pos), np.full((len(pos), 1), HEIGHT_Y)
         dist, kind = cast_rays(pos, self.headings[idx, None] + RAY_OFFSETS, self.scene.side / 2,
                                self.shelves, goal, TARGET_RADIUS, self.scene.ray_length)
@@ -369,11 +387,11 @@ class AGVArena:
             raise ValueError(f"actions must have shape ({self.num_envs}, 2), got {a.shape}")
         if not np.isfinite(a).all():
             raise ValueError("actions contain NaN or inf")
-        forces = (np.clip(a, -1.0, 1.0) * FORCE_MAX).tolist()
+        self._forces[self._rows] = np.clip(a, -1.0, 1.0) * FORCE_MAX
         self._touched[:] = False
         for _ in range(DECISION_PERIOD):      # the action is held for the whole decision period
-            for body, f in zip(self.bodies, forces):
-                body.force = f                # pymunk clears forces after every step
+            pymunk.batch.set_space_bodies(    # pymunk clears forces after every step
+                self.space, pymunk.batch.BodyFields.FORCE, self._force_buffer)
             self.space.step(PHYSICS_DT)       # may call _on_touch
         touched = self._touched.copy()
         vel = self.velocities
@@ -406,7 +424,7 @@ class RunningMeanStd:
     """Running mean and variance of a stream of arrays (Chan et al.'s parallel update)."""
 
     def __init__(self, shape=()):
-        self.mean, self.var, self.count = np.zeros(shape), np.ones(shape), 1e-4
+        self.mean, self.var, self.count, self._std = np.zeros(shape), np.ones(shape), 1e-4, None
 
     def update(self, x):
         x = np.asarray(x, dtype=np.float64).reshape(-1, *self.mean.shape)
@@ -414,11 +432,13 @@ class RunningMeanStd:
         delta, total = mean - self.mean, self.count + n
         self.mean = self.mean + delta * n / total
         self.var = (self.var * self.count + var * n + delta ** 2 * self.count * n / total) / total
-        self.count = total
+        self.count, self._std = total, None
 
     def normalise(self, x, clip=OBS_CLIP):
         """(x - mean) / std, clipped to [-clip, clip]: the RND paper's observation normalisation."""
-        return np.clip((x - self.mean) / np.sqrt(self.var + 1e-8), -clip, clip).astype(np.float32)
+        if self._std is None:   # computed once per update of the statistics, not per call
+            self._std = np.sqrt(self.var + 1e-8)
+        return np.clip((x - self.mean) / self._std, -clip, clip).astype(np.float32)
 
     def state_dict(self):
         return {"mean": torch.as_tensor(self.mean), "var": torch.as_tensor(self.var),
@@ -426,7 +446,7 @@ class RunningMeanStd:
 
     def load_state_dict(self, state):
         self.mean, self.var = state["mean"].numpy(), state["var"].numpy()
-        self.count = state["count"]
+        self.count, self._std = state["count"], None
 
 
 class RewardNormaliser:
@@ -485,14 +505,29 @@ class ActorCritic(nn.Module):
     def value(self, s):
         return self.critic(s).squeeze(-1)
 
-    def dist(self, s):
-        return torch.distributions.Normal(self.actor(s), self.log_std.exp(), validate_args=False)
+    def gaussian(self, s):
+        """pi_theta(.|s) as (mean, std), std expanded to the mean's shape as in
+        torch.distributions.Normal: the two functions below are its formulas written out,
+        which cost less than the object and give the same numbers, bit for bit."""
+        mu = self.actor(s)
+        return mu, self.log_std.exp().expand_as(mu)
+
+    @staticmethod
+    def log_prob(a, mu, std):
+        """log pi(a|s), summed over the 2 forces."""
+        return (-((a - mu) ** 2) / (2 * std ** 2) - std.log()
+                - math.log(math.sqrt(2 * math.pi))).sum(-1)
+
+    @staticmethod
+    def entropy(std):
+        """Mean entropy over a batch: 0.5 log(2 pi e std^2) per force (the same in every state)."""
+        return (0.5 + 0.5 * math.log(2 * math.pi) + std.log()).sum(-1).mean()
 
     def act(self, s):
         """Sample a ~ pi(.|s); returns a, log pi(a|s), V(s) (used while collecting T_m)."""
-        d = self.dist(s)
-        a = d.sample()
-        return a, d.log_prob(a).sum(-1), self.value(s)
+        mu, std = self.gaussian(s)
+        a = mu + std * torch.randn_like(mu)
+        return a, self.log_prob(a, mu, std), self.value(s)
 
 
 class RND(nn.Module):
@@ -580,10 +615,10 @@ EPISODE_WINDOW = 100      # metrics average the last 100 finished episodes
 SOLVED_RETURN = 4.8       # the paper's mark: 5 - length/MaxStep, the target reached nearly always
 
 
-def train(cfg, resume=None, quiet=False):
+def train(cfg, resume=None, quiet=False, stopwatch=None):
     """Algorithm 1. Trains `cfg.algo` on `cfg.scene` and returns the run directory, where
     RunFiles keeps config.json, metrics.csv, model.pt and curves.png. `resume` is a model.pt
-    to continue.
+    to continue; `stopwatch` (a Stopwatch) collects the time spent in each phase.
 
     Ctrl-C finishes the current iteration, saves everything and returns; a NaN or inf in a loss
     raises FloatingPointError naming it, after saving the last good iteration to model.pt.
@@ -617,6 +652,9 @@ def train(cfg, resume=None, quiet=False):
             global_step += N
         obs, _ = arena.reset()
 
+    lap = (stopwatch or Stopwatch()).lap   # lap("env"): the time since the last lap went to env
+    lap("start-up")
+
     def s_norm(x):   # the observation every network sees
         return torch.as_tensor(obs_rms.normalise(x), device=device)
 
@@ -635,13 +673,16 @@ def train(cfg, resume=None, quiet=False):
             a = np.zeros((T, N, 2), np.float32)
             r_e, logp, v, v_final = np.zeros((4, T, N))       # v_final: V(s_t+1) at a truncation
             terminated, done = np.zeros((T, N), bool), np.zeros((T, N), bool)
+            lap("bookkeeping")
             for t in range(T):
                 s_t = s_norm(obs)
                 with torch.inference_mode():
                     a_t, logp_t, v_t = agent.act(s_t)
                 s[t], a[t] = s_t.cpu().numpy(), a_t.cpu().numpy()
                 logp[t], v[t] = logp_t.cpu().numpy(), v_t.cpu().numpy()
+                lap("policy forward")
                 obs, r_e[t], terminated[t], truncated, info = arena.step(a[t])  # env clips a
+                lap("env")
                 s_next[t], done[t] = info["final_obs"], terminated[t] | truncated
                 if truncated.any():   # cut by MaxStep: the future is bootstrapped from V(final obs)
                     with torch.inference_mode():
@@ -651,6 +692,7 @@ def train(cfg, resume=None, quiet=False):
                                      bool(terminated[t, i])))
             with torch.inference_mode():
                 v_last = agent.value(s_norm(obs)).cpu().numpy()
+            lap("policy forward")
 
             # Line 6: update the observation normalisation parameters with T_m
             obs_rms.update(s_next)
@@ -674,6 +716,7 @@ def train(cfg, resume=None, quiet=False):
             # Lines 13-14: normalise r_i and r_e by the running std of their discounted returns
             r_i_hat = r_i_norm(r_i) if rnd_on else r_i
             r_e_hat = r_e_norm(r_e)
+            lap("RND and normalisers (lines 6-14)")
             # Line 15: total reward
             r = cfg.alpha * r_e_hat + beta * r_i_hat
             # Line 16: advantages with the value (GAE; Eq. (4) is its lambda = 1 case)
@@ -687,13 +730,13 @@ def train(cfg, resume=None, quiet=False):
             for epoch in range(cfg.epochs):
                 kls = []
                 for mb in torch.as_tensor(rng.permutation(T * N)).split(cfg.batch_size):
-                    dist = agent.dist(data["s"][mb])
-                    logp_new = dist.log_prob(data["a"][mb]).sum(-1)
+                    mu, std = agent.gaussian(data["s"][mb])
+                    logp_new = agent.log_prob(data["a"][mb], mu, std)
                     adv_mb = data["adv"][mb]
                     adv_mb = (adv_mb - adv_mb.mean()) / (adv_mb.std() + 1e-8)
                     policy_loss = ppo_loss(logp_new, data["logp"][mb], adv_mb, cfg.clip_eps)
                     value_loss = 0.5 * (agent.value(data["s"][mb]) - data["ret"][mb]).pow(2).mean()
-                    entropy = dist.entropy().sum(-1).mean()
+                    entropy = agent.entropy(std)
                     loss = policy_loss + cfg.vf_coef * value_loss - cfg.ent_coef * entropy
                     for name, x in (("policy loss", policy_loss), ("value loss", value_loss)):
                         check_finite(name, x.item(), global_step)   # before any step
@@ -704,6 +747,7 @@ def train(cfg, resume=None, quiet=False):
                     with torch.inference_mode():   # http://joschu.net/blog/kl-approx.html
                         log_ratio = logp_new.detach() - data["logp"][mb]
                         kls.append(((log_ratio.exp() - 1) - log_ratio).mean().item())
+            lap("PPO update (lines 15-20)")
 
             # TRY NOT TO MODIFY: a metrics row and a progress line every iteration, a checkpoint
             # every CHECKPOINT_EVERY iterations
@@ -825,6 +869,19 @@ class RunFiles:
 
 def run_dir(cfg):
     return cfg.out or os.path.join("runs", f"{cfg.scene}__{cfg.algo}__s{cfg.seed}")
+
+
+class Stopwatch:
+    """Seconds spent per phase of training, for --benchmark: lap(name) books the time since the
+    previous lap to `name`."""
+
+    def __init__(self):
+        self.seconds, self.last = collections.defaultdict(float), time.perf_counter()
+
+    def lap(self, name):
+        now = time.perf_counter()
+        self.seconds[name] += now - self.last
+        self.last = now
 
 
 def write_atomic(path, write):
@@ -1305,8 +1362,9 @@ def benchmark_env(scene, num_envs, decisions=300, seed=0):
 
 
 def benchmark(cfg, train_steps=51_200):
-    """--benchmark: env steps/s at 1, 16 and 64 envs, then training steps/s of both algorithms
-    with the given settings (the defaults unless flags say otherwise)."""
+    """--benchmark: env steps/s at 1, 16 and 64 envs; where one training iteration's time goes
+    for both algorithms with the given settings; training steps/s at 16, 32 and 64 envs with
+    the same number of decisions per iteration."""
     import matplotlib
     print(f"machine: {os.cpu_count()} cores; torch {torch.__version__} on {cfg.torch_threads} "
           f"thread(s), numpy {np.__version__}, pymunk {pymunk.version}, "
@@ -1314,13 +1372,55 @@ def benchmark(cfg, train_steps=51_200):
     for n in (1, 16, 64):
         print(f"  env    {cfg.scene}, num_envs={n:3d}, random actions: "
               f"{benchmark_env(cfg.scene, n):9,.0f} env-steps/s")
-    for algo in ("rnd_ppo", "ppo"):
+
+    def timed(run_cfg):
+        """Steps/s of a train() call and the seconds of each of its phases."""
+        clock, rays, observe = Stopwatch(), [0.0], AGVArena._observe
+
+        def timed_observe(self, idx):   # splits the env's time into rays and physics
+            start = time.perf_counter()
+            result = observe(self, idx)
+            rays[0] += time.perf_counter() - start
+            return result
         with tempfile.TemporaryDirectory() as out:
-            run_cfg = dataclasses.replace(cfg, algo=algo, total_timesteps=train_steps, out=out)
-            train(run_cfg, quiet=True)
-            row = read_metrics(os.path.join(out, "metrics.csv"))[-1]
-        print(f"  train  {algo:7s} {cfg.scene}, {cfg.num_envs} envs x {cfg.num_steps} steps, "
-              f"{row['global_step']:,.0f} steps: {row['sps']:9,.0f} training steps/s")
+            AGVArena._observe = timed_observe
+            try:
+                train(dataclasses.replace(run_cfg, total_timesteps=train_steps, out=out),
+                      quiet=True, stopwatch=clock)
+            finally:
+                AGVArena._observe = observe
+            sps = read_metrics(os.path.join(out, "metrics.csv"))[-1]["sps"]
+        seconds = dict(clock.seconds)
+        seconds["env: physics"] = seconds.pop("env") - rays[0]
+        seconds["env: rays and observation"] = rays[0]
+        return sps, seconds
+
+    iterations = math.ceil((train_steps - cfg.warmup_steps) / (cfg.num_envs * cfg.num_steps))
+    print(f"\none iteration ({cfg.num_envs} envs x {cfg.num_steps} decisions), the mean of "
+          f"{iterations} in a {train_steps:,}-step train() on {cfg.scene}:")
+    results = {algo: timed(dataclasses.replace(cfg, algo=algo)) for algo in ("rnd_ppo", "ppo")}
+    phases = ["env: physics", "env: rays and observation", "policy forward",
+              "RND and normalisers (lines 6-14)", "PPO update (lines 15-20)", "bookkeeping"]
+    print(f"  {'phase':34s}" + "".join(f"{algo:>20s}" for algo in results))
+    for phase in phases + ["start-up"]:
+        cells = []
+        for sps, seconds in results.values():
+            per_iteration = sum(seconds[p] for p in phases) / iterations
+            ms = seconds.get(phase, 0.0) / (1 if phase == "start-up" else iterations) * 1e3
+            share = "" if phase == "start-up" else f"{ms / per_iteration / 10:4.0f} %"
+            cells.append(f"{ms:8.1f} ms {share:>6s}")
+        print(f"  {phase + (' (once)' if phase == 'start-up' else ''):34s}" + "".join(
+            f"{c:>20s}" for c in cells))
+    print(f"  {'training steps/s':34s}" + "".join(f"{sps:17,.0f}   " for sps, _ in
+                                                  results.values()))
+    steps = cfg.num_envs * cfg.num_steps
+    print(f"\ntraining steps/s at {steps} decisions per iteration:")
+    for n in (16, 32, 64):
+        if steps % n == 0:
+            row = [timed(dataclasses.replace(cfg, algo=algo, num_envs=n, num_steps=steps // n))[0]
+                   for algo in ("rnd_ppo", "ppo")]
+            print(f"  num_envs {n:3d} x num_steps {steps // n:3d}: rnd_ppo {row[0]:8,.0f}, "
+                  f"ppo {row[1]:8,.0f}")
 
 
 # =============================================================================================

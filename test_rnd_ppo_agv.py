@@ -519,14 +519,16 @@ def test_reward_normaliser_divides_by_the_std_of_discounted_returns():
     np.testing.assert_allclose(out, r / np.std(returns), rtol=1e-3)
 
 
-def test_policy_samples_are_stored_unclipped():
-    agent = agv.ActorCritic(hidden=16)
+def test_policy_samples_are_stored_unclipped_with_normal_s_log_prob():
+    agent, s = agv.ActorCritic(hidden=16), torch.randn(500, agv.OBS_DIM)
     with torch.no_grad():
-        agent.log_std.fill_(1.0)         # wide noise: many samples fall outside [-1, 1]
-        a, logp, _ = agent.act(torch.zeros(500, agv.OBS_DIM))
-        expected = agent.dist(torch.zeros(500, agv.OBS_DIM)).log_prob(a).sum(-1)
+        agent.log_std.copy_(torch.tensor([1.0, -0.5]))   # wide noise: many samples fall
+        a, logp, _ = agent.act(s)                        # outside [-1, 1]
+        normal = torch.distributions.Normal(agent.actor(s), agent.log_std.exp())
+        mu, std = agent.gaussian(s)
     assert (a.abs() > 1).any()
-    torch.testing.assert_close(logp, expected)
+    assert torch.equal(logp, normal.log_prob(a).sum(-1))   # the formulas written out are
+    assert torch.equal(agent.entropy(std), normal.entropy().sum(-1).mean())   # torch's
 
 
 def test_checkpoint_holds_exactly_what_training_ended_with(tmp_path, monkeypatch):
