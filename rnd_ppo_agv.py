@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import collections
 import contextlib
-import copy
 import dataclasses
 import json
 import math
@@ -477,16 +476,26 @@ class RewardNormaliser:
         self.rms.load_state_dict(state["rms"])
 
 
-def mlp(sizes, act=nn.Tanh, out_gain=1.0):
-    """Linear layers with orthogonal init (the PPO implementation details) and `act` between."""
-    layers = []
-    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
-        last = i == len(sizes) - 2
-        layer = nn.Linear(a, b)
-        nn.init.orthogonal_(layer.weight, out_gain if last else math.sqrt(2))
-        nn.init.zeros_(layer.bias)
-        layers += [layer] if last else [layer, act()]
-    return nn.Sequential(*layers)
+class MLP(nn.Sequential):
+    """Linear layers with orthogonal init (the PPO implementation details) and `act` between.
+    Its forward calls torch's functions directly: the same numbers as nn.Sequential's, without
+    the per-module call machinery that costs more than these small layers themselves."""
+
+    def __init__(self, sizes, act=nn.Tanh, out_gain=1.0):
+        layers = []
+        for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+            last = i == len(sizes) - 2
+            layer = nn.Linear(a, b)
+            nn.init.orthogonal_(layer.weight, out_gain if last else math.sqrt(2))
+            nn.init.zeros_(layer.bias)
+            layers += [layer] if last else [layer, act()]
+        super().__init__(*layers)
+        self.linears, self.acts = layers[::2], layers[1::2]   # lists: not registered again
+
+    def forward(self, x):
+        for layer, act in zip(self.linears, self.acts):
+            x = act(nn.functional.linear(x, layer.weight, layer.bias))
+        return nn.functional.linear(x, self.linears[-1].weight, self.linears[-1].bias)
 
 
 class ActorCritic(nn.Module):
@@ -498,8 +507,8 @@ class ActorCritic(nn.Module):
 
     def __init__(self, hidden=128, layers=2):
         super().__init__()
-        self.actor = mlp([OBS_DIM] + [hidden] * layers + [2], out_gain=0.01)
-        self.critic = mlp([OBS_DIM] + [hidden] * layers + [1], out_gain=1.0)
+        self.actor = MLP([OBS_DIM] + [hidden] * layers + [2], out_gain=0.01)
+        self.critic = MLP([OBS_DIM] + [hidden] * layers + [1], out_gain=1.0)
         self.log_std = nn.Parameter(torch.zeros(2))
 
     def value(self, s):
@@ -537,8 +546,8 @@ class RND(nn.Module):
 
     def __init__(self, hidden=64, k=64):
         super().__init__()
-        self.f = mlp([OBS_DIM, hidden, hidden, k], act=nn.LeakyReLU, out_gain=math.sqrt(2))
-        self.f_hat = mlp([OBS_DIM, hidden, hidden, k], act=nn.LeakyReLU, out_gain=math.sqrt(2))
+        self.f = MLP([OBS_DIM, hidden, hidden, k], act=nn.LeakyReLU, out_gain=math.sqrt(2))
+        self.f_hat = MLP([OBS_DIM, hidden, hidden, k], act=nn.LeakyReLU, out_gain=math.sqrt(2))
         self.f.requires_grad_(False)  # phi stays as initialised, throughout training
 
     def r_i(self, s):
@@ -824,7 +833,7 @@ class RunFiles:
         self.rows.append(row)
         with open(self.metrics, "a") as f:
             f.write(metrics_line(row))
-        self.last_good = copy.deepcopy(self.checkpoint(global_step, row["wall_s"], episodes))
+        self.last_good = cloned(self.checkpoint(global_step, row["wall_s"], episodes))
         self.iteration += 1
         if self.iteration % CHECKPOINT_EVERY == 0:
             self.save(snapshot_path(self.out, 100))
@@ -882,6 +891,16 @@ class Stopwatch:
         now = time.perf_counter()
         self.seconds[name] += now - self.last
         self.last = now
+
+
+def cloned(x):
+    """A copy of a checkpoint that training will not change: tensors cloned, containers
+    rebuilt (copy.deepcopy does the same, ten times slower)."""
+    if isinstance(x, dict):
+        return {k: cloned(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return type(x)(map(cloned, x))
+    return x.clone() if isinstance(x, torch.Tensor) else x
 
 
 def write_atomic(path, write):
