@@ -693,9 +693,10 @@ def train(cfg, resume=None, quiet=False, stopwatch=None):
                 obs, r_e[t], terminated[t], truncated, info = arena.step(a[t])  # env clips a
                 lap("env")
                 s_next[t], done[t] = info["final_obs"], terminated[t] | truncated
-                if truncated.any():   # cut by MaxStep: the future is bootstrapped from V(final obs)
+                if truncated.any():   # cut by MaxStep: bootstrap the future from V(final obs)
                     with torch.inference_mode():
-                        v_final[t, truncated] = agent.value(s_norm(s_next[t, truncated])).cpu().numpy()
+                        v_t = agent.value(s_norm(s_next[t, truncated]))
+                    v_final[t, truncated] = v_t.cpu().numpy()
                 for i in np.flatnonzero(info["_episode"]):   # TRY NOT TO MODIFY: episode stats
                     episodes.append((float(info["episode"]["r"][i]), int(info["episode"]["l"][i]),
                                      bool(terminated[t, i])))
@@ -708,7 +709,7 @@ def train(cfg, resume=None, quiet=False, stopwatch=None):
 
             # Lines 7-12: intrinsic reward r_i of Eq. (3) on s_t+1, and N_pre Adam steps of f_hat
             # on the distillation loss. Lines 8-9 sample a_t ~ pi and s_t+1 ~ p: those samples are
-            # T_m's, already collected on line 5. r_i is the novelty the agent met while collecting.
+            # T_m's, collected on line 5: r_i is the novelty the agent met while collecting.
             rnd_loss, r_i = float("nan"), np.zeros((T, N))
             if rnd_on:
                 s_next_norm = s_norm(s_next.reshape(T * N, OBS_DIM))
@@ -1339,8 +1340,8 @@ def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
 
 def results_markdown(table):
     """The README's results table from compare()'s rows."""
-    lines = ["| scene | algo | steps to return 4.8: median (range), seeds that got there | "
-             "paper (one run) | final return | final episode length | deterministic success "
+    lines = [f"| scene | algo | steps to return {SOLVED_RETURN}: median (range), seeds that got "
+             "there | paper (one run) | final return | final episode length | deterministic success "
              "(100 episodes) | random policy success |", "| --- " * 8 + "|"]
     for r in table:
         got = [x[0] for x in r["solved"] if x]
