@@ -1496,7 +1496,8 @@ def build_parser():
                               "the default settings, the README's results table (default budget "
                               f"{STUDY_STEPS:,} steps)")
     actions.add_argument("--benchmark", action="store_true",
-                         help="print env and training steps per second, then exit")
+                         help="print env steps/s, where a training iteration's time goes, "
+                              "and training steps/s at 16, 32 and 64 envs, then exit")
     actions.add_argument("--plot-scenes", action="store_true",
                          help="write figures/scene_<name>.png for every scene, then exit")
     return parser
