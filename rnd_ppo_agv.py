@@ -493,7 +493,7 @@ class MLP(nn.Sequential):
         self.linears, self.acts = layers[::2], layers[1::2]   # lists: not registered again
 
     def forward(self, x):
-        for layer, act in zip(self.linears, self.acts):
+        for layer, act in zip(self.linears, self.acts):   # every layer but the last
             x = act(nn.functional.linear(x, layer.weight, layer.bias))
         return nn.functional.linear(x, self.linears[-1].weight, self.linears[-1].bias)
 
@@ -695,8 +695,8 @@ def train(cfg, resume=None, quiet=False, stopwatch=None):
                 s_next[t], done[t] = info["final_obs"], terminated[t] | truncated
                 if truncated.any():   # cut by MaxStep: bootstrap the future from V(final obs)
                     with torch.inference_mode():
-                        v_t = agent.value(s_norm(s_next[t, truncated]))
-                    v_final[t, truncated] = v_t.cpu().numpy()
+                        v_cut = agent.value(s_norm(s_next[t, truncated]))
+                    v_final[t, truncated] = v_cut.cpu().numpy()
                 for i in np.flatnonzero(info["_episode"]):   # TRY NOT TO MODIFY: episode stats
                     episodes.append((float(info["episode"]["r"][i]), int(info["episode"]["l"][i]),
                                      bool(terminated[t, i])))
@@ -799,15 +799,16 @@ class RunFiles:
                      lambda f: f.write(json.dumps(dataclasses.asdict(cfg), indent=2).encode()))
 
     def start(self, resume):
-        """A fresh run: drop stale snapshots, start metrics.csv; returns (0, no episodes).
+        """A fresh run: drop stale snapshots and eval.json, start metrics.csv; returns (0, no
+        episodes).
         A resumed one: restore every part and RNG, keep the metrics rows up to the checkpoint;
         returns its step count and its last episodes."""
         episodes = collections.deque(maxlen=EPISODE_WINDOW)
-        if resume is None:
-            for stale in [snapshot_path(self.out, pct) for pct in SNAPSHOTS] + ["eval.json"]:
-                with contextlib.suppress(FileNotFoundError):
-                    os.remove(os.path.join(self.out, stale))
-        else:
+        stale = [] if resume else [snapshot_path(self.out, pct) for pct in SNAPSHOTS]
+        for path in stale + [os.path.join(self.out, "eval.json")]:   # eval.json: of a model
+            with contextlib.suppress(FileNotFoundError):                 # that trains on now
+                os.remove(path)
+        if resume is not None:
             ckpt = load_checkpoint(resume)   # on the CPU: load_state_dict moves it where it goes
             for name, part in self.parts.items():
                 part.load_state_dict(ckpt[name])
@@ -936,15 +937,14 @@ def metrics_line(row):
 
 
 def read_metrics(path):
-    """metrics.csv as a list of dicts of floats ([] if there is no such file). A last line cut
-    short by a crash is left out."""
+    """metrics.csv as a list of dicts of floats ([] if there is no such file). Every complete
+    line ends in a newline: what follows the last one, a row cut short by a crash, is left out."""
     if not os.path.isfile(path):
         return []
     with open(path) as f:
-        header, *lines = f.read().split("\n")
+        header, *lines, _ = f.read().split("\n")
     names = header.split(",")
-    return [dict(zip(names, map(float, line.split(",")))) for line in lines
-            if line.count(",") == len(names) - 1 and not line.endswith(",")]
+    return [dict(zip(names, map(float, line.split(",")))) for line in lines]
 
 
 def solved_at(rows, threshold=SOLVED_RETURN):
@@ -1275,7 +1275,9 @@ def study_worker(stop):
 def study_job(cfg):
     if not STUDY_STOP.is_set():
         resume = snapshot_path(run_dir(cfg), 100) if run_status(cfg) == "partial" else None
-        evaluation(train(cfg, resume=resume, quiet=True))
+        out = train(cfg, resume=resume, quiet=True)
+        if run_status(cfg) == "done":   # not a run that a Ctrl-C stopped part-way
+            evaluation(out)
 
 
 def run_all(cfgs, jobs):
@@ -1451,7 +1453,7 @@ EXAMPLES = """examples:
   python rnd_ppo_agv.py --scene simple_static         # train RND-PPO (--algo ppo: baseline)
   python rnd_ppo_agv.py --eval runs/simple_static__rnd_ppo__s1/model.pt --render
   python rnd_ppo_agv.py --compare --scene all --seeds 5   # the study of the README
-  python rnd_ppo_agv.py --benchmark                   # env and training steps per second
+  python rnd_ppo_agv.py --benchmark                   # steps/s, and where the time goes
   python rnd_ppo_agv.py --plot-scenes                 # figures/scene_<name>.png"""
 
 
