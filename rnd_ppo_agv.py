@@ -466,7 +466,13 @@ class RewardNormaliser:
             self.ret = self.gamma * self.ret + r
             returns[t] = self.ret
         self.rms.update(returns)
-        return rewards / np.sqrt(self.rms.var + 1e-8)
+        return rewards / self.scale
+
+    @property
+    def scale(self):
+        """What rewards are divided by: the running std of the discounted return (a float64,
+        so that a float32 r_i is divided in float64, too)."""
+        return np.sqrt(self.rms.var + 1e-8)
 
     def state_dict(self):
         return {"ret": torch.as_tensor(self.ret), "rms": self.rms.state_dict()}
@@ -737,6 +743,16 @@ def train(cfg, resume=None, quiet=False, stopwatch=None):
             data = {k: torch.as_tensor(x.reshape(T * N, *x.shape[2:]), dtype=torch.float32,
                                        device=device)
                     for k, x in dict(s=s, a=a, logp=logp, adv=adv, ret=ret).items()}
+            # TRY NOT TO MODIFY: what T_m looked like, for metrics.csv (how a run fails)
+            with torch.inference_mode():
+                mu_abs = agent.actor(data["s"]).abs().mean().item()
+            diagnosis = dict(
+                clip_frac=float((np.abs(a) > 1).mean()), mu_abs=mu_abs,
+                std=agent.log_std.exp().mean().item(),
+                r_e_scale=float(r_e_norm.scale),
+                r_i_scale=float(r_i_norm.scale) if rnd_on else float("nan"),
+                r_e_hat_max=float(np.abs(r_e_hat).max()), r_i_hat_max=float(np.abs(r_i_hat).max()),
+                explained_var=float(1 - np.var(ret - v) / max(np.var(ret), 1e-12)))
             for epoch in range(cfg.epochs):
                 kls = []
                 for mb in torch.as_tensor(rng.permutation(T * N)).split(cfg.batch_size):
@@ -766,7 +782,7 @@ def train(cfg, resume=None, quiet=False, stopwatch=None):
                 r_i_mean=float(r_i.mean()), policy_loss=policy_loss.item(),
                 value_loss=value_loss.item(), rnd_loss=rnd_loss, entropy=entropy.item(),
                 approx_kl=float(np.mean(kls)),   # over the last epoch's minibatches
-                lr=lr))
+                lr=lr, **diagnosis))
     return files.out
 
 
@@ -777,7 +793,13 @@ def train(cfg, resume=None, quiet=False, stopwatch=None):
 
 METRICS = ("global_step", "wall_s", "sps", "return_mean", "ep_len_mean", "success_rate",
            "episodes", "r_i_mean", "policy_loss", "value_loss", "rnd_loss", "entropy",
-           "approx_kl", "lr")
+           "approx_kl", "lr",
+           # the diagnosis of a run (see the README's "How a run fails"): the share of sampled
+           # action values the env clips, the policy's mean |mu| and std, what each reward
+           # normaliser divides by, the iteration's largest |r_e_hat| and |r_i_hat|, and the
+           # critic's explained variance on T_m (1: perfect; 0: no better than the mean)
+           "clip_frac", "mu_abs", "std", "r_e_scale", "r_i_scale", "r_e_hat_max", "r_i_hat_max",
+           "explained_var")
 SNAPSHOTS = (25, 50, 75)  # percent of training at which a copy of model.pt is kept
 CHECKPOINT_EVERY = 10     # iterations between two writes of model.pt (also at the end)
 
@@ -988,7 +1010,8 @@ def progress_line(row, total):
     if row["episodes"] == 0:
         return line + f"no episode finished yet | ETA {eta:4.0f} s"
     return line + (f"return {row['return_mean']:6.2f} | ep len {row['ep_len_mean']:6.0f} | "
-                   f"success {row['success_rate']:4.0%} | ETA {eta:4.0f} s")
+                   f"success {row['success_rate']:4.0%} | clipped {row['clip_frac']:4.0%} | "
+                   f"ETA {eta:4.0f} s")
 
 
 # =============================================================================================

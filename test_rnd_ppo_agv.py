@@ -590,6 +590,25 @@ def test_ppo_leaves_the_predictor_untouched_and_rnd_ppo_never_trains_f(tmp_path)
                        if n.startswith("f_hat."))
 
 
+def test_metrics_diagnose_the_policy_and_the_reward_scales(tmp_path):
+    out = agv.train(tiny_config(tmp_path), quiet=True)
+    rows = agv.read_metrics(os.path.join(out, "metrics.csv"))
+    ckpt = torch.load(os.path.join(out, "model.pt"), weights_only=True)
+    first, last = rows[0], rows[-1]
+    # The untrained policy: mean near 0 (last layer gain 0.01), std 1, so a sampled action value
+    # falls outside [-1, 1] with probability 2 P(z > 1) = 0.317 (256 samples per iteration).
+    assert first["mu_abs"] < 0.05 and first["std"] == pytest.approx(1.0, abs=1e-2)
+    assert abs(first["clip_frac"] - 0.317) < 0.12
+    for name in ("r_e", "r_i"):   # each scale is what that normaliser divides by, at the end
+        var = ckpt[f"{name}_norm"]["rms"]["var"].item()
+        assert last[f"{name}_scale"] == pytest.approx(math.sqrt(var + 1e-8), rel=1e-5)
+        assert last[f"{name}_hat_max"] > 0
+    assert all(r["explained_var"] <= 1 for r in rows)
+    ppo = agv.read_metrics(os.path.join(agv.train(tiny_config(tmp_path / "ppo", algo="ppo"),
+                                                  quiet=True), "metrics.csv"))
+    assert all(math.isnan(r["r_i_scale"]) and r["r_i_hat_max"] == 0 for r in ppo)
+
+
 @slow
 def test_short_training_beats_a_random_policy(tmp_path, monkeypatch):
     # A small open room: the target is 7 m away in a straight line, MaxStep 200.
