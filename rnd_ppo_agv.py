@@ -25,6 +25,7 @@ import argparse
 import collections
 import contextlib
 import dataclasses
+import functools
 import json
 import math
 import multiprocessing
@@ -33,6 +34,7 @@ import signal
 import sys
 import tempfile
 import time
+import warnings
 from concurrent.futures import ProcessPoolExecutor, as_completed
 
 import numpy as np
@@ -152,6 +154,17 @@ class Scene:
 
     def __post_init__(self):
         half = self.side / 2
+        try:
+            finite = np.isfinite(np.array([self.side, self.ray_length, *self.start, *np.ravel(
+                self.targets), *np.ravel(self.shelves)], dtype=float)).all()
+        except (TypeError, ValueError):   # not numbers at all
+            finite = False
+        if not finite:
+            raise ValueError(f"scene {self.name!r}: sizes and coordinates must be finite "
+                             "numbers (no NaN or inf)")
+        if not isinstance(self.max_steps, int) or isinstance(self.max_steps, bool):
+            raise ValueError(f"scene {self.name!r}: max_steps must be an integer, got "
+                             f"{self.max_steps!r}")
         if self.side <= 0 or self.max_steps <= 0 or self.ray_length <= 0 or not self.targets:
             raise ValueError(f"scene {self.name!r}: side, max_steps and ray_length must be "
                              "positive and there must be at least one target spot")
@@ -173,6 +186,42 @@ class Scene:
         walls = ((-h - w, -h - w, h + w, -h), (-h - w, h, h + w, h + w),
                  (-h - w, -h, -h, h), (h, -h, h + w, h))
         return walls + tuple(self.shelves)
+
+
+@functools.lru_cache(maxsize=None)   # once per layout: an arena is built many times
+def warn_if_unreachable(scene):
+    """A warning for every target that the AGV cannot touch from the start (a flood fill)."""
+    reach, centres = reachable_cells(scene)
+    for target in scene.targets:
+        if not (reach & (np.hypot(*(centres - np.array(target)[:, None, None]))
+                         <= AGV_RADIUS + TARGET_RADIUS)).any():
+            warnings.warn(f"scene {scene.name!r}: the AGV cannot reach target {target} from "
+                          "the start: the shelves leave no way wide enough", stacklevel=3)
+
+
+def reachable_cells(scene, res=0.1):
+    """Where the AGV's centre can get to from the start: a flood fill over a grid of cells of
+    side `res` whose centres keep the AGV (and its contact skin) clear of every box.
+    Returns (reach, centres): a boolean grid, and the cell centres as (2, n, n) x and z."""
+    h = scene.side / 2
+    c = np.arange(-h + res / 2, h, res)
+    x, z = np.meshgrid(c, c, indexing="ij")
+    free = np.ones_like(x, dtype=bool)
+    for x0, z0, x1, z1 in scene.boxes:
+        dx, dz = np.maximum(np.maximum(x0 - x, 0), x - x1), np.maximum(np.maximum(z0 - z, 0), z - z1)
+        free &= np.hypot(dx, dz) > AGV_RADIUS + CONTACT_SKIN
+    reach = np.zeros_like(free)
+    reach[tuple(np.minimum(((np.array(scene.start) + h) / res).astype(int), len(c) - 1))] = True
+    while True:   # grow by one cell in the four directions, until nothing new is reached
+        grown = reach.copy()
+        grown[1:] |= reach[:-1]
+        grown[:-1] |= reach[1:]
+        grown[:, 1:] |= reach[:, :-1]
+        grown[:, :-1] |= reach[:, 1:]
+        grown &= free
+        if (grown == reach).all():
+            return reach, np.stack([x, z])
+        reach = grown
 
 
 def box_distance(point, box):
@@ -280,6 +329,7 @@ class AGVArena:
         if int(num_envs) != num_envs or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
         self.scene = get_scene(scene)
+        warn_if_unreachable(self.scene)
         self.num_envs = n = int(num_envs)
         self.shelves = np.array(self.scene.shelves, dtype=np.float64).reshape(-1, 4)
         self.spots = np.array(self.scene.targets, dtype=np.float64)
@@ -320,6 +370,7 @@ class AGVArena:
         self.steps = np.zeros(n, dtype=np.int64)
         self.returns = np.zeros(n)
         self.rng = np.random.default_rng(seed)
+        self.ready = False   # the copies have no episode (and no target) before reset()
 
     def _add_shape(self, shape, kind, copy_index):
         shape.collision_type, shape.copy_index = kind, copy_index
@@ -365,6 +416,7 @@ class AGVArena:
         if seed is not None:
             self.rng = np.random.default_rng(seed)
         self._reset_copies(np.arange(self.num_envs))
+        self.ready = True
         return self._observe(np.arange(self.num_envs)), {}
 
     def _observe(self, idx):
@@ -381,6 +433,8 @@ class AGVArena:
                                rays.reshape(n, -1)], axis=1).astype(np.float32)
 
     def step(self, actions):
+        if not self.ready:
+            raise RuntimeError("AGVArena.step() before reset(): call reset() to start episodes")
         a = np.asarray(actions, dtype=np.float64)
         if a.shape != (self.num_envs, 2):
             raise ValueError(f"actions must have shape ({self.num_envs}, 2), got {a.shape}")

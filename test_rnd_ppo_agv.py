@@ -83,52 +83,40 @@ def segment_blocked(a, b, box, samples=2000):
     return bool(((p[:, 0] > x0) & (p[:, 0] < x1) & (p[:, 1] > z0) & (p[:, 1] < z1)).any())
 
 
-def reachable_cells(scene, res=0.1):
-    """Flood fill from the start over a grid whose free cells keep the AGV clear of every box."""
-    h = scene.side / 2
-    c = np.arange(-h + res / 2, h, res)
-    x, z = np.meshgrid(c, c, indexing="ij")
-    free = np.ones_like(x, dtype=bool)
-    for x0, z0, x1, z1 in scene.boxes:
-        dx = np.maximum(np.maximum(x0 - x, 0), x - x1)
-        dz = np.maximum(np.maximum(z0 - z, 0), z - z1)
-        free &= np.hypot(dx, dz) > agv.AGV_RADIUS + agv.CONTACT_SKIN
-    cell = lambda p: (int((p[0] + h) / res), int((p[1] + h) / res))
-    reach = np.zeros_like(free)
-    reach[cell(scene.start)] = True
-    while True:
-        grown = reach.copy()
-        grown[1:] |= reach[:-1]
-        grown[:-1] |= reach[1:]
-        grown[:, 1:] |= reach[:, :-1]
-        grown[:, :-1] |= reach[:, 1:]
-        grown &= free
-        if (grown == reach).all():
-            return reach, cell
-        reach = grown
+def reached(scene, point, res=0.1):
+    """Whether the AGV's centre can get within touching distance of `point` (flood fill)."""
+    reach, (x, z) = agv.reachable_cells(scene, res)
+    return bool((reach & (np.hypot(x - point[0], z - point[1]) <= 1.0)).any())
 
 
 @pytest.mark.parametrize("name", list(PAPER))
 def test_shelves_block_every_straight_path_and_leave_every_target_reachable(name):
     scene = agv.SCENES[name]
     assert len(scene.shelves) >= (3 if name.startswith("simple") else 6)
-    reach, cell = reachable_cells(scene)
     for target in scene.targets:
         # (a) the straight line from the start is blocked by a shelf
         assert any(segment_blocked(scene.start, target, s) for s in scene.shelves), target
         # (b) a path of AGV-clear cells leads from the start to the target
-        assert reach[cell(target)], f"{name}: target {target} unreachable"
+        assert reached(scene, target), f"{name}: target {target} unreachable"
         # (c) neither start nor target overlaps a shelf
         for shelf in scene.shelves:
             assert agv.box_distance(target, shelf) > agv.TARGET_RADIUS
             assert agv.box_distance(scene.start, shelf) > agv.AGV_RADIUS
 
 
-def test_reachability_search_can_fail():
+def test_an_unreachable_target_is_found_and_warned_about():
     # A wall of shelves across the arena cuts the target off: the search must say so.
     scene = open_scene(shelves=((-10.0, 2.0, 10.0, 3.0),))
-    reach, cell = reachable_cells(scene)
-    assert not reach[cell(scene.targets[0])]
+    with pytest.warns(UserWarning, match="cannot reach target"):
+        agv.AGVArena(scene)
+    assert not reached(scene, scene.targets[0])
+    # A gap of 1.2 m lets the AGV (1 m wide, with skin 1.08 m) through; one of 1.0 m does not.
+    for gap, passes in ((1.2, True), (1.0, False)):
+        scene = open_scene(shelves=((-10.0, 2.0, -gap / 2, 3.0), (gap / 2, 2.0, 10.0, 3.0)))
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            agv.AGVArena(scene)
+        assert reached(scene, scene.targets[0]) == passes and bool(caught) != passes
 
 
 def test_bad_user_scenes_are_refused():
@@ -136,6 +124,13 @@ def test_bad_user_scenes_are_refused():
         open_scene(shelves=((-1.0, 4.0, 1.0, 6.0),))
     with pytest.raises(ValueError, match="inside the walls"):
         open_scene(targets=((9.8, 0.0),))
+    for bad in (dict(side=math.nan), dict(start=(0.0, math.inf)), dict(targets=((math.nan, 1.0),)),
+                dict(shelves=((0.0, 0.0, math.inf, 1.0),)), dict(ray_length=math.inf)):
+        with pytest.raises(ValueError, match="finite"):
+            open_scene(**bad)
+    for steps in (50.5, 50.0, "50", True):
+        with pytest.raises(ValueError, match="max_steps must be an integer"):
+            open_scene(max_steps=steps)
 
 
 # =============================================================================================
@@ -400,6 +395,9 @@ def test_bad_input_is_refused():
             arena.step([[0.0, 0.0], [value, 0.0]])
     with pytest.raises(ValueError, match="num_envs"):
         agv.AGVArena("simple_static", num_envs=0)
+    fresh = agv.AGVArena("simple_static", num_envs=2)   # before reset() there is no episode
+    with pytest.raises(RuntimeError, match="before reset"):
+        fresh.step(np.zeros((2, 2)))
 
 
 # =============================================================================================
