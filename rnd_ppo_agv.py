@@ -25,7 +25,10 @@ import argparse
 import collections
 import contextlib
 import dataclasses
+import errno
 import functools
+import glob
+import io
 import json
 import math
 import multiprocessing
@@ -498,6 +501,8 @@ class RunningMeanStd:
                 "count": float(self.count)}
 
     def load_state_dict(self, state):
+        if state["mean"].shape != self.mean.shape:
+            raise ValueError(f"shape {tuple(state['mean'].shape)}, not {self.mean.shape}")
         self.mean, self.var = state["mean"].numpy(), state["var"].numpy()
         self.count, self._std = state["count"], None
 
@@ -650,10 +655,18 @@ def make_networks(cfg, device="cpu"):
             RND(cfg.rnd_hidden, cfg.rnd_k).to(device))
 
 
-def validate(cfg):
-    """Refuse settings that cannot train, before anything starts, naming the valid choices."""
+def validate(cfg, scene=None):
+    """Refuse settings that cannot train, before anything is written, naming the valid choices.
+    `scene`: the layout a resumed run trained on (its checkpoint's), which need not be in SCENES."""
     problems = []
-    if cfg.scene not in SCENES:
+    for field in dataclasses.fields(Config):   # each value of its default's type
+        value, kind = getattr(cfg, field.name), type(field.default)
+        allowed = (int, float) if kind is float else kind   # lr 1 is a float too
+        if not isinstance(value, allowed) or isinstance(value, bool) != (kind is bool):
+            problems.append(f"{field.name} must be of type {kind.__name__}, got {value!r}")
+    if problems:
+        raise ValueError("invalid settings:\n  " + "\n  ".join(problems))
+    if cfg.scene not in SCENES and (scene is None or scene.name != cfg.scene):
         problems.append(f"unknown scene {cfg.scene!r}; valid scenes: {', '.join(SCENES)}")
     if cfg.algo not in ("rnd_ppo", "ppo"):
         problems.append(f"unknown algo {cfg.algo!r}; valid: rnd_ppo, ppo")
@@ -665,7 +678,7 @@ def validate(cfg):
                  "layers", "rnd_hidden", "rnd_k", "torch_threads"):
         if getattr(cfg, name) < 1:
             problems.append(f"{name} must be at least 1, got {getattr(cfg, name)}")
-    for name in ("n_pre", "warmup_steps", "alpha", "beta", "lr", "rnd_lr", "ent_coef",
+    for name in ("seed", "n_pre", "warmup_steps", "alpha", "beta", "lr", "rnd_lr", "ent_coef",
                  "vf_coef", "max_grad_norm", "clip_eps"):
         if not getattr(cfg, name) >= 0:
             problems.append(f"{name} must be >= 0, got {getattr(cfg, name)}")
@@ -675,6 +688,9 @@ def validate(cfg):
     if cfg.batch_size > cfg.num_envs * cfg.num_steps:
         problems.append(f"batch_size {cfg.batch_size} is larger than the rollout T_m "
                         f"(num_envs x num_steps = {cfg.num_envs * cfg.num_steps})")
+    if cfg.total_timesteps <= cfg.warmup_steps:
+        problems.append(f"total_timesteps {cfg.total_timesteps:,} leaves no training after the "
+                        f"{cfg.warmup_steps:,} warm-up steps; give more")
     if problems:
         raise ValueError("invalid settings:\n  " + "\n  ".join(problems))
     return cfg
@@ -684,15 +700,22 @@ EPISODE_WINDOW = 100      # metrics average the last 100 finished episodes
 SOLVED_RETURN = 4.8       # the paper's mark: 5 - length/MaxStep, the target reached nearly always
 
 
-def train(cfg, resume=None, quiet=False, stopwatch=None):
+def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None):
     """Algorithm 1. Trains `cfg.algo` on `cfg.scene` and returns the run directory, where
     RunFiles keeps config.json, metrics.csv, model.pt and curves.png. `resume` is a model.pt
-    to continue; `stopwatch` (a Stopwatch) collects the time spent in each phase.
+    whose run goes on, in its own directory. A new run refuses a directory that holds a run,
+    unless `overwrite`. `stopwatch` (a Stopwatch) collects the time spent in each phase.
 
-    Ctrl-C finishes the current iteration, saves everything and returns; a NaN or inf in a loss
-    raises FloatingPointError naming it, after saving the last good iteration to model.pt.
+    Ctrl-C finishes the current iteration, saves everything and raises Interrupted, which says
+    how to continue; a NaN or inf in a loss raises FloatingPointError naming it, after saving
+    the last good iteration to model.pt. A bad file or place raises RunError. Nothing is
+    written before every setting and file has been checked.
     """
-    validate(cfg)
+    ckpt = load_checkpoint(resume) if resume else None
+    scene = scene_from_dict(ckpt["scene"]) if ckpt else None   # a resumed run keeps its layout
+    if resume:
+        cfg = dataclasses.replace(cfg, out=resume_dir(cfg, resume))
+    validate(cfg, scene)
     torch.set_num_threads(cfg.torch_threads)
     device = torch.device("cuda" if cfg.device == "cuda" or (
         cfg.device == "auto" and torch.cuda.is_available()) else "cpu")
@@ -700,7 +723,7 @@ def train(cfg, resume=None, quiet=False, stopwatch=None):
     beta = cfg.beta if rnd_on else 0.0   # the PPO baseline: no intrinsic reward
     T, N = cfg.num_steps, cfg.num_envs
     rng = np.random.default_rng(cfg.seed)
-    arena = AGVArena(cfg.scene, N, seed=cfg.seed)
+    arena = AGVArena(scene or cfg.scene, N, seed=cfg.seed)
     obs, _ = arena.reset()
 
     # Lines 1-3: initialise theta (policy and critic), phi (f, fixed) and phi_hat (f_hat).
@@ -713,7 +736,8 @@ def train(cfg, resume=None, quiet=False, stopwatch=None):
     # TRY NOT TO MODIFY: the run's files, and where a resumed run left off
     files = RunFiles(cfg, dict(agent=agent, rnd=rnd, opt=opt, rnd_opt=rnd_opt, obs_rms=obs_rms,
                                r_e_norm=r_e_norm, r_i_norm=r_i_norm), rng, arena, quiet)
-    global_step, episodes = files.start(resume)  # episodes: deque of (return, length, reached)
+    global_step, episodes = files.start(resume, ckpt, overwrite)   # episodes: deque of
+    # (return, length, reached) of the last EPISODE_WINDOW episodes
     if resume is None:   # warm the observation statistics up with a random policy (RND's recipe)
         for _ in range(math.ceil(cfg.warmup_steps / N)):
             obs, *_ = arena.step(rng.uniform(-1, 1, (N, 2)))
@@ -837,6 +861,8 @@ def train(cfg, resume=None, quiet=False, stopwatch=None):
                 value_loss=value_loss.item(), rnd_loss=rnd_loss, entropy=entropy.item(),
                 approx_kl=float(np.mean(kls)),   # over the last epoch's minibatches
                 lr=lr, **diagnosis))
+    if stop["now"] and global_step < cfg.total_timesteps:
+        raise Interrupted(files.how_to_continue())
     return files.out
 
 
@@ -858,11 +884,24 @@ SNAPSHOTS = (25, 50, 75)  # percent of training at which a copy of model.pt is k
 CHECKPOINT_EVERY = 10     # iterations between two writes of model.pt (also at the end)
 
 
+class RunError(Exception):
+    """A fault in a file or a place that the user can mend; main() prints it on one line."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C stopped a run after saving it; the message says what model.pt holds."""
+
+
+RUN_FILES = ("config.json", "metrics.csv", "model.pt", "model_*pct.pt", "model_step*.pt",
+             "curves.png", "eval.json", "trajectories.png")   # what --overwrite removes
+
+
 class RunFiles:
     """Everything train() writes, in run_dir(cfg): config.json at the start, one metrics.csv
     row appended per iteration, model.pt every CHECKPOINT_EVERY iterations and on leaving the
-    `with` block (the end, Ctrl-C, a NaN stop), model_25pct.pt ... when due, curves.png at the
-    end. `parts` are the objects with a state_dict that a checkpoint holds."""
+    `with` block (the end, Ctrl-C, a NaN stop), model_25pct.pt ... at the iteration that passes
+    25 % ... of total_timesteps, curves.png at the end. `parts` are the objects with a
+    state_dict that a checkpoint holds."""
 
     def __init__(self, cfg, parts, rng, arena, quiet):
         self.cfg, self.parts, self.rng, self.arena, self.quiet = cfg, parts, rng, arena, quiet
@@ -870,33 +909,71 @@ class RunFiles:
         self.metrics = os.path.join(self.out, "metrics.csv")
         self.t0, self.wall0, self.step0, self.iteration = time.perf_counter(), 0.0, 0, 0
         self.rows, self.last_good = [], None   # last_good: the last finished iteration's state
-        os.makedirs(self.out, exist_ok=True)
-        write_atomic(os.path.join(self.out, "config.json"),
-                     lambda f: f.write(json.dumps(dataclasses.asdict(cfg), indent=2).encode()))
 
-    def start(self, resume):
-        """A fresh run: drop stale snapshots and eval.json, start metrics.csv; returns (0, no
-        episodes).
-        A resumed one: restore every part and RNG, keep the metrics rows up to the checkpoint;
-        returns its step count and its last episodes."""
+    def start(self, resume, ckpt, overwrite):
+        """Check, then write: a fresh run refuses a directory that holds a run (unless
+        `overwrite`: then it removes RUN_FILES), a resumed one refuses to rewind its run.
+        Returns the step to go on from and the last episodes (a deque)."""
         episodes = collections.deque(maxlen=EPISODE_WINDOW)
-        stale = [] if resume else [snapshot_path(self.out, pct) for pct in SNAPSHOTS]
-        for path in stale + [os.path.join(self.out, "eval.json")]:   # eval.json: of a model
-            with contextlib.suppress(FileNotFoundError):                 # that trains on now
+        model = snapshot_path(self.out, 100)
+        if os.path.exists(self.out) and not os.path.isdir(self.out):
+            raise RunError(f"the run directory {self.out!r} is a file")
+        held = read_metrics(self.metrics)
+        if resume is None and (held or os.path.exists(model)) and not overwrite:
+            raise RunError(f"{self.out} already holds a run; continue it with --resume {model}"
+                           ", or start it again with --overwrite")
+        if ckpt is not None:
+            for name, part in self.parts.items():   # first: weights that do not fit refuse
+                load_part(part, ckpt, name, resume)
+            self.step0 = ckpt["global_step"]
+            if self.step0 >= self.cfg.total_timesteps:
+                raise RunError(f"{resume} is at step {self.step0:,}, at or past total_timesteps "
+                               f"{self.cfg.total_timesteps:,}; give a larger --total-timesteps "
+                               "to extend it")
+            if os.path.exists(model) and not os.path.samefile(resume, model):
+                ahead = load_checkpoint(model)["global_step"]
+                if ahead > self.step0:
+                    raise RunError(f"{resume} is at step {self.step0:,}, but its run went on to "
+                                   f"step {ahead:,} ({model}): resuming would drop what came "
+                                   "after; copy it into a new directory to branch off there")
+        try:
+            os.makedirs(self.out, exist_ok=True)
+        except OSError as e:
+            raise RunError(f"cannot make the run directory {self.out!r}: {e.strerror}") from None
+        # eval.json rates a model that now trains on; --overwrite removes the old run entirely
+        for pattern in RUN_FILES if overwrite and resume is None else ("eval.json",):
+            for path in glob.glob(os.path.join(glob.escape(self.out), pattern)):
                 os.remove(path)
-        if resume is not None:
-            ckpt = load_checkpoint(resume)   # on the CPU: load_state_dict moves it where it goes
-            for name, part in self.parts.items():
-                part.load_state_dict(ckpt[name])
+        write_atomic(os.path.join(self.out, "config.json"), lambda f: f.write(
+            json.dumps(dataclasses.asdict(self.cfg), indent=2).encode()))
+        if ckpt is not None:
             self.rng.bit_generator.state = ckpt["rng"]
             self.arena.rng.bit_generator.state = ckpt["arena_rng"]
             torch.set_rng_state(ckpt["torch_rng"])
-            self.wall0, self.step0 = ckpt["wall_s"], ckpt["global_step"]
+            self.wall0 = ckpt["wall_s"]
             episodes.extend(map(tuple, ckpt["episodes"]))
-            self.rows = [r for r in read_metrics(self.metrics) if r["global_step"] <= self.step0]
+            self.rows = [r for r in held if r["global_step"] <= self.step0]
+            if ckpt["config"]["total_timesteps"] != self.cfg.total_timesteps:
+                self.extend(ckpt["config"]["total_timesteps"])
         write_atomic(self.metrics, lambda f: f.write("".join(
             map(metrics_line, [None] + self.rows)).encode()))
         return self.step0, episodes
+
+    def extend(self, old_total):
+        """A resumed run with a new total_timesteps goes on as if it had been planned that long:
+        the learning rate is the new length's schedule (so it rises where the run resumes), and
+        new snapshots are taken at 25 % ... of the new length. The old ones, taken at 25 % ...
+        of the old length, are renamed model_step<step>.pt."""
+        for pct in SNAPSHOTS:
+            path = snapshot_path(self.out, pct)
+            if os.path.exists(path):
+                step = load_checkpoint(path)["global_step"]
+                os.replace(path, os.path.join(self.out, f"model_step{step}.pt"))
+        if not self.quiet:
+            lr = self.cfg.lr * (1 - self.step0 / self.cfg.total_timesteps)
+            print(f"extending the run from {old_total:,} to {self.cfg.total_timesteps:,} steps: "
+                  f"the learning rate follows the new length's schedule ({lr:.3g} now); the "
+                  "snapshots of the old length are now model_step<step>.pt", flush=True)
 
     def log(self, global_step, episodes, stats):
         """One iteration done: a metrics row, maybe a progress line, checkpoints when due."""
@@ -908,17 +985,20 @@ class RunFiles:
                    ep_len_mean=ep[:, 1].mean() if len(ep) else float("nan"),
                    success_rate=ep[:, 2].mean() if len(ep) else float("nan"),
                    episodes=len(ep), **stats)
+        before = self.rows[-1]["global_step"] if self.rows else self.step0
         self.rows.append(row)
-        with open(self.metrics, "a") as f:
-            f.write(metrics_line(row))
+        try:
+            with open(self.metrics, "a") as f:
+                f.write(metrics_line(row))
+        except OSError as e:
+            raise RunError(f"cannot write {self.metrics}: {e.strerror}") from None
         self.last_good = cloned(self.checkpoint(global_step, row["wall_s"], episodes))
         self.iteration += 1
         if self.iteration % CHECKPOINT_EVERY == 0:
             self.save(snapshot_path(self.out, 100))
         for pct in SNAPSHOTS:   # model_25pct.pt, ...: the policy part-way, for Figs. 5-6
-            path = snapshot_path(self.out, pct)
-            if global_step >= pct / 100 * self.cfg.total_timesteps and not os.path.exists(path):
-                self.save(path)
+            if before < pct / 100 * self.cfg.total_timesteps <= global_step:
+                self.save(snapshot_path(self.out, pct))
         if not self.quiet and (self.iteration % 2 == 0 or
                                global_step >= self.cfg.total_timesteps):
             print(progress_line(row, self.cfg.total_timesteps), flush=True)
@@ -934,7 +1014,16 @@ class RunFiles:
         return ckpt
 
     def save(self, path):
-        write_atomic(path, lambda f: torch.save(self.last_good, f))
+        buffer = io.BytesIO()   # torch.save on a full disk says "unexpected pos"; f.write says
+        torch.save(self.last_good, buffer)   # "no space left", and write_atomic passes that on
+        write_atomic(path, lambda f: f.write(buffer.getbuffer()))
+
+    def how_to_continue(self):
+        if self.last_good is None:
+            return f"no iteration had finished; nothing was saved in {self.out}"
+        model = snapshot_path(self.out, 100)
+        return (f"{model} holds step {self.last_good['global_step']:,}; continue with: "
+                f"python rnd_ppo_agv.py --resume {model}")
 
     def __enter__(self):
         return self
@@ -951,6 +1040,8 @@ class RunFiles:
                 f"model.pt holds the last good iteration, step {self.last_good['global_step']:,}."
                 if self.last_good else "No iteration had finished; no model.pt was written.")
             ) from None
+        elif issubclass(kind, KeyboardInterrupt):   # a second Ctrl-C, mid-iteration
+            raise Interrupted(self.how_to_continue()) from None
         return False
 
 
@@ -983,11 +1074,19 @@ def cloned(x):
 
 def write_atomic(path, write):
     """Write a file through `write(f)` into a temporary file, then rename it over `path`: a
-    crash mid-write leaves the previous complete file."""
-    tmp = f"{path}.tmp"
-    with open(tmp, "wb") as f:
-        write(f)
-    os.replace(tmp, path)
+    crash or a full disk mid-write leaves the previous complete file. The temporary name holds
+    the process id, so that two runs never write the same one."""
+    tmp = f"{path}.{os.getpid()}.tmp"
+    try:
+        with open(tmp, "wb") as f:
+            write(f)
+        os.replace(tmp, path)
+    except OSError as e:
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        kept = "; the previous file is kept" if os.path.exists(path) else ""
+        raise RunError(f"cannot write {path}: " + ("no space left on the device" if
+                       e.errno == errno.ENOSPC else str(e.strerror or e)) + kept) from None
 
 
 def snapshot_path(out, pct):
@@ -995,10 +1094,57 @@ def snapshot_path(out, pct):
     return os.path.join(out, "model.pt" if pct == 100 else f"model_{pct}pct.pt")
 
 
+CHECKPOINT_KEYS = ("agent", "rnd", "opt", "rnd_opt", "obs_rms", "r_e_norm", "r_i_norm",
+                   "global_step", "wall_s", "episodes", "config", "scene", "rng",
+                   "arena_rng", "torch_rng")
+
+
 def load_checkpoint(path, device="cpu"):
+    """A model.pt as a dict, loaded with weights_only (it may come from someone else) and
+    checked: a missing, foreign or damaged file is one RunError that says which."""
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"no checkpoint at {path!r} (expected a run's model.pt)")
-    return torch.load(path, map_location=device, weights_only=True)
+        raise RunError(f"no checkpoint at {path!r} (expected a run's model.pt)")
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=True)
+    except Exception as e:   # empty, text, cut short, or a pickle that weights_only refuses
+        raise RunError(f"{path} is not a model.pt of this program ({first_line(e)})") from None
+    missing = [k for k in CHECKPOINT_KEYS if k not in ckpt] if isinstance(ckpt, dict) else \
+        ["all (it holds a " + type(ckpt).__name__ + ")"]
+    if missing:
+        raise RunError(f"{path} is not a model.pt of this program: it lacks {', '.join(missing)}")
+    unknown = set(ckpt["config"]) - {f.name for f in dataclasses.fields(Config)}
+    if unknown:
+        raise RunError(f"{path} has settings this program does not know: "
+                       f"{', '.join(sorted(unknown))}")
+    try:
+        validate(Config(**ckpt["config"]), scene_from_dict(ckpt["scene"]))
+    except (TypeError, ValueError) as e:
+        raise RunError(f"{path} holds a layout or settings that are not valid "
+                       f"({' '.join(str(e).split())})") from None
+    return ckpt
+
+
+def load_part(part, ckpt, name, path):
+    """part.load_state_dict(ckpt[name]), refused on one line if it does not fit."""
+    try:
+        part.load_state_dict(ckpt[name])
+    except (RuntimeError, KeyError, TypeError, ValueError, AttributeError) as e:
+        raise RunError(f"{path}: its {name} does not fit its settings ({first_line(e)})") \
+            from None
+
+
+def first_line(error):
+    """The gist of an error message: its first sentence."""
+    return (str(error).strip().splitlines() or [type(error).__name__])[0].split(". ")[0]
+
+
+def resume_dir(cfg, resume):
+    """The directory a resumed run goes on in: the one its model.pt lies in."""
+    where = os.path.dirname(resume) or "."
+    if cfg.out and os.path.abspath(cfg.out) != os.path.abspath(where):
+        raise ValueError(f"--resume goes on in {where!r}, where its model.pt lies; "
+                         f"drop --out {cfg.out!r}")
+    return cfg.out or where
 
 
 def scene_from_dict(d):
@@ -1009,7 +1155,8 @@ def scene_from_dict(d):
 
 def metrics_line(row):
     """One line of metrics.csv; None gives the header."""
-    return ",".join(METRICS if row is None else (f"{row[k]:.6g}" for k in METRICS)) + "\n"
+    return ",".join(METRICS if row is None else (  # steps and counts exact: 1002048, not 1e6
+        str(row[k]) if isinstance(row[k], int) else f"{row[k]:.6g}" for k in METRICS)) + "\n"
 
 
 def read_metrics(path):
@@ -1076,11 +1223,9 @@ def load_policy(path):
     """A trained model.pt: (config, scene, actor-critic, RND, observation normaliser)."""
     ckpt = load_checkpoint(path)
     cfg = Config(**ckpt["config"])
-    agent, rnd = make_networks(cfg)
-    agent.load_state_dict(ckpt["agent"])
-    rnd.load_state_dict(ckpt["rnd"])
-    obs_rms = RunningMeanStd(OBS_DIM)
-    obs_rms.load_state_dict(ckpt["obs_rms"])
+    (agent, rnd), obs_rms = make_networks(cfg), RunningMeanStd(OBS_DIM)
+    for name, part in dict(agent=agent, rnd=rnd, obs_rms=obs_rms).items():
+        load_part(part, ckpt, name, path)
     return cfg, scene_from_dict(ckpt["scene"]), agent, rnd, obs_rms
 
 
@@ -1350,11 +1495,15 @@ def study_worker(stop):
 
 
 def study_job(cfg):
-    if not STUDY_STOP.is_set():
-        resume = snapshot_path(run_dir(cfg), 100) if run_status(cfg) == "partial" else None
-        out = train(cfg, resume=resume, quiet=True)
-        if run_status(cfg) == "done":   # not a run that a Ctrl-C stopped part-way
-            evaluation(out)
+    if STUDY_STOP.is_set():
+        return
+    model = snapshot_path(run_dir(cfg), 100)
+    try:   # a "new" run replaces only a folder with no model.pt: nothing there to continue
+        out = train(cfg, resume=model if run_status(cfg) == "partial" else None,
+                    overwrite=not os.path.exists(model), quiet=True)
+    except Interrupted:   # saved; the study's next call resumes it
+        return
+    evaluation(out)
 
 
 def run_all(cfgs, jobs):
@@ -1368,7 +1517,8 @@ def run_all(cfgs, jobs):
                 future.result()
         except KeyboardInterrupt:
             stop.set()
-            raise
+            raise KeyboardInterrupt("finished runs are kept, and the same command resumes the "
+                                    "others") from None
 
 
 def random_success(scene, episodes=100, seed=0):
@@ -1554,6 +1704,9 @@ def build_parser():
         settings.add_argument("--" + field.name.replace("_", "-"), **flag_options(field))
     options = parser.add_argument_group("options of the actions")
     options.add_argument("--quiet", action="store_true", help="no progress lines")
+    options.add_argument("--overwrite", action="store_true", help="let a new run replace the "
+                         "run in its directory (without it, a directory that holds a run is "
+                         "refused: --resume continues it)")
     options.add_argument("--episodes", type=int, default=100,
                          help="episodes for --eval (default: 100)")
     options.add_argument("--render", action="store_true",
@@ -1618,6 +1771,8 @@ def main(argv=None):
                 raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
             render = os.path.join(os.path.dirname(args.eval), "trajectories.png") \
                 if args.render else None
+            if render and not os.access(os.path.dirname(render) or ".", os.W_OK):
+                raise RunError(f"cannot write {render}: the folder is read-only")
             result = evaluate(args.eval, args.episodes, render)
             print(f"{args.eval}: success rate {result['success_rate']:.0%} over {args.episodes}"
                   " episodes, " + (f"mean steps to the target {result['mean_steps']:.1f}"
@@ -1630,10 +1785,10 @@ def main(argv=None):
                 if fixed:
                     raise ValueError(f"--resume keeps the run's settings; drop {sorted(fixed)}")
                 saved = load_checkpoint(args.resume)["config"]
-                cfg = Config(**{**saved, **given, "out": os.path.dirname(args.resume)})
+                cfg = Config(**{**saved, **given, "out": os.path.dirname(args.resume) or "."})
             else:
                 cfg = Config(**given)
-            out = train(cfg, resume=args.resume, quiet=args.quiet)
+            out = train(cfg, resume=args.resume, overwrite=args.overwrite, quiet=args.quiet)
             rows = read_metrics(os.path.join(out, "metrics.csv"))
             solved = solved_at(rows)
             outcome = (f"first reached {SOLVED_RETURN} at step {solved[0]:,.0f} "
@@ -1642,15 +1797,14 @@ def main(argv=None):
             print(f"{cfg.scene}, {cfg.algo}, seed {cfg.seed}: the return over the last "
                   f"{EPISODE_WINDOW} episodes {outcome}")
             print(f"run saved in {out}/ (metrics.csv, model.pt, curves.png, config.json)")
-    except (ValueError, FileNotFoundError) as e:
+    except ValueError as e:   # a bad flag or setting: the usage form
         parser.error(str(e))
-    except KeyboardInterrupt:
-        print("interrupted: finished runs and checkpoints are kept; the same command resumes",
-              file=sys.stderr)
-        return 130
-    except FloatingPointError as e:
+    except (RunError, FloatingPointError) as e:   # a fault at run time: one line
         print(f"error: {e}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt as e:   # 130 = 128 + SIGINT, as a shell reports it
+        print(f"interrupted: {e}" if str(e) else "interrupted", file=sys.stderr)
+        return 130
     return 0
 
 

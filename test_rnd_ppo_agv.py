@@ -701,7 +701,7 @@ def test_a_crash_between_checkpoints_loses_no_row_on_resume(tmp_path, monkeypatc
 
 
 @slow
-def test_ctrl_c_saves_everything_and_exits_cleanly(tmp_path):
+def test_ctrl_c_saves_everything_and_exits_130_saying_how_to_continue(tmp_path):
     proc = subprocess.Popen([sys.executable, "rnd_ppo_agv.py", "--out", str(tmp_path),
                              "--total-timesteps", "10000000", "--num-envs", "4",
                              "--num-steps", "32", "--batch-size", "64"],
@@ -713,8 +713,8 @@ def test_ctrl_c_saves_everything_and_exits_cleanly(tmp_path):
     time.sleep(1.0)
     proc.send_signal(signal.SIGINT)
     output, _ = proc.communicate(timeout=60)
-    assert proc.returncode == 0, output
-    assert "interrupted" in output
+    assert proc.returncode == 130, output   # so that `train && eval` stops here
+    assert f"continue with: python rnd_ppo_agv.py --resume {tmp_path / 'model.pt'}" in output
     for name in ("model.pt", "metrics.csv", "curves.png", "config.json"):
         assert (tmp_path / name).exists(), name
     ckpt = torch.load(tmp_path / "model.pt", weights_only=True)
@@ -729,7 +729,8 @@ def test_ctrl_c_saves_everything_and_exits_cleanly(tmp_path):
     (["--batch-size", "4096", "--num-envs", "4", "--num-steps", "64"], "larger than the rollout"),
     (["--gamma", "1.5"], "gamma must lie in [0, 1]"),
     (["--device", "tpu"], "valid: auto, cpu, cuda"),
-    (["--eval", "no/such/model.pt"], "no checkpoint"),
+    (["--seed", "-1"], "seed must be >= 0"),
+    (["--total-timesteps", "1000"], "leaves no training after the 2,048 warm-up steps"),
 ])
 def test_cli_refuses_bad_settings_before_training(argv, message, capsys, tmp_path):
     with pytest.raises(SystemExit) as e:
@@ -759,6 +760,220 @@ def test_flags_take_the_type_of_their_default():
 
 
 # =============================================================================================
+# Run files: what happens when ... (the README's table; each test first did the harm it names)
+# =============================================================================================
+
+def files_of(folder):
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.is_file()}
+
+
+def one_error_line(capsys):
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1 and "Traceback" not in err, err
+    return err
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    """A tiny finished run (model.pt, snapshots, metrics.csv) to copy, damage and resume."""
+    out = tmp_path_factory.mktemp("finished")
+    agv.train(tiny_config(out, total_timesteps=64 + 8 * 128), quiet=True)
+    return out
+
+
+def copy_run(src, dst):
+    dst.mkdir(parents=True, exist_ok=True)
+    for name, data in files_of(src).items():
+        (dst / name).write_bytes(data)
+    return dst
+
+
+def test_a_new_run_refuses_a_folder_that_holds_a_run(finished_run, tmp_path, capsys):
+    run = copy_run(finished_run, tmp_path / "b")
+    before = files_of(run)
+    argv = ["--out", str(run), "--quiet"] + [f"--{k.replace('_', '-')}={v}" for k, v in TINY.items()]
+    assert agv.main(argv + ["--total-timesteps", "500"]) == 1
+    err = one_error_line(capsys)
+    assert "already holds a run" in err and "--resume" in err and "--overwrite" in err
+    assert files_of(run) == before                       # untouched, byte for byte
+    assert agv.main(argv + ["--total-timesteps", "500", "--overwrite"]) == 0
+    rows = agv.read_metrics(run / "metrics.csv")
+    assert [r["global_step"] for r in rows] == [64 + 128 * k for k in range(1, 5)]
+    assert not list(run.glob("model_*pct.pt")) or all(   # old snapshots gone; new ones are ours
+        torch.load(p, weights_only=True)["global_step"] <= 576 for p in run.glob("model_*pct.pt"))
+
+
+def test_resume_goes_on_in_the_folder_of_its_model_pt(finished_run, tmp_path, monkeypatch):
+    run = copy_run(finished_run, tmp_path / "x")
+    monkeypatch.chdir(run)                                # `cd runs/x && ... --resume model.pt`
+    assert agv.main(["--resume", "model.pt", "--total-timesteps", str(64 + 10 * 128),
+                     "--quiet"]) == 0
+    assert not (run / "runs").exists()
+    assert agv.read_metrics(run / "metrics.csv")[-1]["global_step"] == 64 + 10 * 128
+
+
+def test_resume_from_a_snapshot_refuses_to_rewind_its_run(finished_run, tmp_path, capsys):
+    run = copy_run(finished_run, tmp_path / "r")
+    before = files_of(run)
+    assert agv.main(["--resume", str(run / "model_25pct.pt"), "--quiet"]) == 1
+    assert "went on to step 1,088" in one_error_line(capsys)
+    assert files_of(run) == before
+    assert agv.main(["--resume", str(run / "model.pt"), "--quiet"]) == 1   # finished: say how
+    assert "give a larger --total-timesteps" in one_error_line(capsys)
+    assert files_of(run) == before
+
+
+def test_extending_a_run_follows_the_new_length_and_renames_old_snapshots(finished_run, tmp_path):
+    run = copy_run(finished_run, tmp_path / "e")
+    old = agv.read_metrics(run / "metrics.csv")
+    step0 = old[-1]["global_step"]
+    steps = {p.name: torch.load(p, weights_only=True)["global_step"]
+             for p in run.glob("model_*pct.pt")}
+    cfg = agv.Config(**{**torch.load(run / "model.pt", weights_only=True)["config"],
+                        "total_timesteps": 64 + 16 * 128, "out": str(run)})
+    agv.train(cfg, resume=str(run / "model.pt"), quiet=True)
+    rows = agv.read_metrics(run / "metrics.csv")
+    for r in rows[len(old):]:   # as if planned that long: lr of the new length's schedule
+        assert r["lr"] == pytest.approx(cfg.lr * (1 - (r["global_step"] - 128) /
+                                                  cfg.total_timesteps), rel=1e-5)
+    for name, step in steps.items():                # kept, under a name that says their step
+        assert torch.load(run / f"model_step{step}.pt", weights_only=True)["global_step"] == step
+    # 25 % and 50 % of the new length lie before step0: those snapshots cannot be taken again
+    assert not (run / "model_25pct.pt").exists() and not (run / "model_50pct.pt").exists()
+    assert torch.load(run / "model_75pct.pt", weights_only=True)["global_step"] >= \
+        0.75 * cfg.total_timesteps > step0
+
+
+def test_a_run_of_a_users_scene_resumes_from_the_layout_in_its_checkpoint(tmp_path, monkeypatch):
+    room = agv.Scene("my_room", 10.0, (-2.5, -2.5), ((2.5, 2.5),), (), 200, 10.0)
+    monkeypatch.setitem(agv.SCENES, "my_room", room)
+    cfg = tiny_config(tmp_path, scene="my_room")
+    agv.train(cfg, quiet=True)
+    monkeypatch.delitem(agv.SCENES, "my_room")           # a new process: only the file's scenes
+    assert agv.main(["--resume", str(tmp_path / "model.pt"), "--total-timesteps", "1000",
+                     "--quiet"]) == 0
+    assert agv.load_policy(str(tmp_path / "model.pt"))[1] == room
+
+
+def test_metrics_keep_steps_as_exact_integers(tmp_path, monkeypatch):
+    row = dict.fromkeys(agv.METRICS, 0.5) | dict(global_step=1_002_048, episodes=100)
+    line = agv.metrics_line(row)
+    assert line.startswith("1002048,") and ",100," in line
+    cfg = tiny_config(tmp_path, total_timesteps=1_002_048)
+    tmp_path.joinpath("config.json").write_text(agv.json.dumps(dataclasses.asdict(cfg)))
+    tmp_path.joinpath("metrics.csv").write_text(agv.metrics_line(None) + line)
+    tmp_path.joinpath("model.pt").write_bytes(b"")
+    assert agv.read_metrics(tmp_path / "metrics.csv")[0]["global_step"] == 1_002_048
+    assert agv.run_status(cfg) == "done"
+
+
+def damaged(kind, good, path):
+    """Write a model.pt damaged in one way."""
+    ckpt = torch.load(good, weights_only=True)
+    if kind == "empty":
+        path.write_bytes(b"")
+    elif kind == "text":
+        path.write_text("this is not a checkpoint\n")
+    elif kind == "truncated":                             # head -c 1000 model.pt
+        path.write_bytes(good.read_bytes()[:1000])
+    elif kind == "pickled module":                        # code, refused by weights_only
+        torch.save(torch.nn.Linear(2, 2), path)
+    elif kind == "missing keys":
+        torch.save({"agent": ckpt["agent"]}, path)
+    elif kind == "unknown setting":
+        torch.save({**ckpt, "config": {**ckpt["config"], "warp_drive": 1}}, path)
+    elif kind == "sizes do not match":
+        torch.save({**ckpt, "config": {**ckpt["config"], "hidden": 64}}, path)
+    return str(path)
+
+
+BAD_FILES = ["empty", "text", "truncated", "pickled module", "missing keys", "unknown setting",
+             "sizes do not match"]
+
+
+@pytest.mark.parametrize("kind", BAD_FILES)
+def test_a_bad_model_file_gets_one_line_for_eval_and_resume(kind, finished_run, tmp_path, capsys):
+    path = damaged(kind, finished_run / "model.pt", tmp_path / "model.pt")
+    for action in (["--eval", path], ["--resume", path, "--total-timesteps", "5000"]):
+        assert agv.main(action) == 1, (kind, action)
+        assert path in one_error_line(capsys)
+    assert sorted(os.listdir(tmp_path)) == ["model.pt"]   # nothing written beside it
+
+
+def test_a_bad_place_gets_one_line(tmp_path, capsys, monkeypatch):
+    (tmp_path / "afile").write_text("x")
+    for out, message in ((tmp_path / "afile", "is a file"),
+                         (tmp_path / "afile" / "x", "cannot make the run directory")):
+        assert agv.main(["--out", str(out), "--total-timesteps", "3000", "--quiet"]) == 1
+        assert message in one_error_line(capsys)
+    assert (tmp_path / "afile").read_text() == "x"
+    monkeypatch.setattr(agv.os, "access", lambda *a: False)   # a read-only folder (we are root)
+    monkeypatch.setattr(agv, "evaluate", lambda *a: pytest.fail("evaluated before the check"))
+    model = tmp_path / "model.pt"
+    model.write_bytes(b"")
+    assert agv.main(["--eval", str(model), "--render"]) == 1
+    assert "read-only" in one_error_line(capsys)
+
+
+def test_a_full_disk_is_named_and_keeps_the_previous_file(tmp_path):
+    path = tmp_path / "model.pt"
+    path.write_bytes(b"last good")
+
+    def fill_up(f):
+        f.write(b"x" * 4096)
+        raise OSError(agv.errno.ENOSPC, "No space left on device")
+    with pytest.raises(agv.RunError, match="no space left on the device; the previous file is kept"):
+        agv.write_atomic(str(path), fill_up)
+    assert path.read_bytes() == b"last good" and os.listdir(tmp_path) == ["model.pt"]
+
+
+def write_many(path, text, n=200):
+    for _ in range(n):
+        agv.write_atomic(path, lambda f: f.write(text.encode()))
+
+
+def test_two_writers_of_one_file_never_share_a_temporary_file(tmp_path):
+    import multiprocessing
+    path = str(tmp_path / "metrics.csv")
+    texts = ["a" * 100_000, "b" * 100_000]
+    ctx = multiprocessing.get_context("spawn")
+    procs = [ctx.Process(target=write_many, args=(path, t)) for t in texts]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(60)
+    assert [p.exitcode for p in procs] == [0, 0]          # neither died mid-rename
+    assert open(path).read() in texts and os.listdir(tmp_path) == ["metrics.csv"]
+
+
+def test_refused_settings_leave_the_run_untouched(finished_run, tmp_path, capsys):
+    run = copy_run(finished_run, tmp_path / "s")
+    before = files_of(run)
+    for argv in (["--seed", "-1"], ["--total-timesteps", "1000"]):
+        with pytest.raises(SystemExit):
+            agv.main(argv + ["--out", str(run), "--overwrite"])
+        capsys.readouterr()
+        assert files_of(run) == before
+    for bad in (dict(total_timesteps="100"), dict(seed=1.5), dict(num_envs=True),
+                dict(beta="0.5")):                        # from Python, the same refusal
+        name = next(iter(bad))
+        with pytest.raises(ValueError, match=f"{name} must be of type"):
+            agv.train(agv.Config(**{**dataclasses.asdict(tiny_config(run)), **bad}),
+                      overwrite=True)
+        assert files_of(run) == before
+
+
+def test_ctrl_c_before_the_first_iteration_says_nothing_was_saved(tmp_path, monkeypatch):
+    @agv.contextlib.contextmanager
+    def pressed_at_once():
+        yield {"now": True}
+    monkeypatch.setattr(agv, "deferred_interrupt", pressed_at_once)
+    with pytest.raises(agv.Interrupted, match="no iteration had finished"):
+        agv.train(tiny_config(tmp_path), quiet=True)
+    assert not (tmp_path / "model.pt").exists()
+
+
+# =============================================================================================
 # The study (--compare)
 # =============================================================================================
 
@@ -772,7 +987,8 @@ def test_run_status_tells_done_partial_and_new(tmp_path, monkeypatch):
         if not hasattr(log_then_ctrl_c, "sent"):
             log_then_ctrl_c.sent = os.kill(os.getpid(), signal.SIGINT)
     monkeypatch.setattr(agv.RunFiles, "log", log_then_ctrl_c)
-    agv.train(cfg, quiet=True)
+    with pytest.raises(agv.Interrupted, match="continue with"):
+        agv.train(cfg, quiet=True)
     assert agv.read_metrics(os.path.join(cfg.out, "metrics.csv"))[-1]["global_step"] == 64 + 128
     assert agv.run_status(cfg) == "partial"
     monkeypatch.setattr(agv.RunFiles, "log", real)
