@@ -700,11 +700,12 @@ EPISODE_WINDOW = 100      # metrics average the last 100 finished episodes
 SOLVED_RETURN = 4.8       # the paper's mark: 5 - length/MaxStep, the target reached nearly always
 
 
-def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None):
+def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explain=None):
     """Algorithm 1. Trains `cfg.algo` on `cfg.scene` and returns the run directory, where
     RunFiles keeps config.json, metrics.csv, model.pt and curves.png. `resume` is a model.pt
     whose run goes on, in its own directory. A new run refuses a directory that holds a run,
-    unless `overwrite`. `stopwatch` (a Stopwatch) collects the time spent in each phase.
+    unless `overwrite`. `stopwatch` (a Stopwatch) collects the time spent in each phase;
+    `explain(line, **values)` is shown what each pseudocode line produced (--explain).
 
     Ctrl-C finishes the current iteration, saves everything and raises Interrupted, which says
     how to continue; a NaN or inf in a loss raises FloatingPointError naming it, after saving
@@ -732,6 +733,8 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None):
     rnd_opt = torch.optim.Adam(rnd.f_hat.parameters(), lr=cfg.rnd_lr, fused=True)
     obs_rms = RunningMeanStd(OBS_DIM)
     r_e_norm, r_i_norm = RewardNormaliser(N, cfg.gamma), RewardNormaliser(N, cfg.gamma)
+    show = explain or (lambda line, **values: None)   # --explain prints them; else a no-op
+    show("1-3", agent=agent, rnd=rnd)
 
     # TRY NOT TO MODIFY: the run's files, and where a resumed run left off
     files = RunFiles(cfg, dict(agent=agent, rnd=rnd, opt=opt, rnd_opt=rnd_opt, obs_rms=obs_rms,
@@ -744,6 +747,7 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None):
             obs_rms.update(obs)
             global_step += N
         obs, _ = arena.reset()
+        show("warm-up", steps=global_step, obs_rms=obs_rms)
 
     lap = (stopwatch or Stopwatch()).lap   # lap("env"): the time since the last lap went to env
     lap("start-up")
@@ -787,9 +791,11 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None):
             with torch.inference_mode():
                 v_last = agent.value(s_norm(obs)).cpu().numpy()
             lap("policy forward")
+            show("5", s=s, s_next=s_next, a=a, r_e=r_e, terminated=terminated, done=done)
 
             # Line 6: update the observation normalisation parameters with T_m
             obs_rms.update(s_next)
+            show("6", obs_rms=obs_rms)
 
             # Lines 7-12: intrinsic reward r_i of Eq. (3) on s_t+1, and N_pre Adam steps of f_hat
             # on the distillation loss. Lines 8-9 sample a_t ~ pi and s_t+1 ~ p: those samples are
@@ -806,16 +812,21 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None):
                     rnd_opt.zero_grad()
                     loss.backward()
                     rnd_opt.step()
-
+            show("7-12", r_i=r_i, rnd=rnd if rnd_on else None, n_pre=cfg.n_pre,
+                 s_next_norm=s_next_norm if rnd_on else None)
             # Lines 13-14: normalise r_i and r_e by the running std of their discounted returns
             r_i_hat = r_i_norm(r_i) if rnd_on else r_i
             r_e_hat = r_e_norm(r_e)
             lap("RND and normalisers (lines 6-14)")
+            show("13-14", r_i_hat=r_i_hat, r_e_hat=r_e_hat, r_i_scale=r_i_norm.scale,
+                 r_e_scale=r_e_norm.scale, rnd_on=rnd_on)
             # Line 15: total reward
             r = cfg.alpha * r_e_hat + beta * r_i_hat
+            show("15", r=r, alpha=cfg.alpha, beta=beta)
             # Line 16: advantages with the value (GAE; Eq. (4) is its lambda = 1 case)
             v_next = np.where(done, v_final, np.concatenate([v[1:], v_last[None]]))
             adv, ret = gae(r, v, v_next, terminated, done, cfg.gamma, cfg.gae_lambda)
+            show("16", adv=adv, ret=ret, v=v)
 
             # Lines 17-20: E epochs of minibatches of B, maximising Eq. (6) with Adam
             data = {k: torch.as_tensor(x.reshape(T * N, *x.shape[2:]), dtype=torch.float32,
@@ -851,6 +862,8 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None):
                     with torch.inference_mode():   # http://joschu.net/blog/kl-approx.html
                         log_ratio = logp_new.detach() - data["logp"][mb]
                         kls.append(((log_ratio.exp() - 1) - log_ratio).mean().item())
+                show("17-20", epoch=epoch + 1, epochs=cfg.epochs, minibatches=len(kls),
+                     policy_loss=policy_loss, value_loss=value_loss, entropy=entropy, kls=kls)
             lap("PPO update (lines 15-20)")
 
             # TRY NOT TO MODIFY: a metrics row and a progress line every iteration, a checkpoint
@@ -893,7 +906,7 @@ class Interrupted(KeyboardInterrupt):
 
 
 RUN_FILES = ("config.json", "metrics.csv", "model.pt", "model_*pct.pt", "model_step*.pt",
-             "curves.png", "eval.json", "trajectories.png")   # what --overwrite removes
+             "curves.png", "eval.json", "trajectories.png", "episode.gif")   # what --overwrite removes
 
 
 class RunFiles:
@@ -1350,6 +1363,94 @@ def plot_trajectories(result, path, title):
     save_figure(fig, path, dpi=110)
 
 
+def record_episodes(model_path, episodes=1, seed=0):
+    """The deterministic policy's episodes, one after another, step by step, for animate():
+    a list per episode of dicts with the AGV position, heading, target, the 17 rays (what each
+    hit and how far), the return so far and, for an RND-PPO model, Eq. (3)'s r_i of the
+    observation (None for PPO, whose predictor never trained)."""
+    cfg, scene, agent, rnd, obs_rms = load_policy(model_path)
+    arena, recorded = AGVArena(scene, 1, seed=seed), []
+
+    def view(o, ret, done, heading):
+        rays, vel = o[0, 8:].reshape(NUM_RAYS, RAY_FEATURES), o[0, 6:8]
+        if vel @ vel > HEADING_MIN_SPEED ** 2:   # the arena's rule for the sensors' heading
+            heading = math.atan2(vel[1], vel[0])
+        with torch.inference_mode():
+            r_i = rnd.r_i(torch.as_tensor(obs_rms.normalise(o))).item() \
+                if cfg.algo == "rnd_ppo" else None
+        return dict(pos=o[0, [0, 2]], target=o[0, [3, 5]], heading=heading, ret=ret, done=done,
+                    hit=rays[:, :3].argmax(1), dist=rays[:, 3] * scene.ray_length, r_i=r_i)
+
+    obs, _ = arena.reset()
+    for _ in range(episodes):
+        frames = [view(obs, 0.0, False, math.pi / 2)]
+        while not frames[-1]["done"]:
+            with torch.inference_mode():
+                mean = agent.actor(torch.as_tensor(obs_rms.normalise(obs))).numpy()
+            obs, reward, term, trunc, info = arena.step(mean)   # obs: the next step's, or the
+            frames.append(view(info["final_obs"], frames[-1]["ret"] + float(reward[0]),  # next
+                               bool(term[0] or trunc[0]), frames[-1]["heading"]))     # episode's
+        recorded.append(frames)
+    return cfg, scene, recorded
+
+
+def animate(model_path, path, episodes=1, seed=0, seconds=10.0, fps=15):
+    """episode.gif: the trained AGV driving, its fading trail, the episode's target and its 17
+    rays coloured by what they hit (solid: the 360-degree sensor; dashed: the forward one),
+    with the step, the return so far and r_i. Every `stride`-th step is drawn, so that an
+    episode plays in at most `seconds`. Returns the number of frames."""
+    from matplotlib.animation import PillowWriter
+    from matplotlib.collections import LineCollection
+    from matplotlib.patches import Circle
+    cfg, scene, recorded = record_episodes(model_path, episodes, seed)
+    frames = []
+    for k, ep in enumerate(recorded):   # the last step of each episode is always shown
+        stride = max(1, math.ceil(len(ep) / (seconds * fps)))
+        frames += [(k, t) for t in sorted(set(range(0, len(ep), stride)) | {len(ep) - 1})]
+    fig, ax = pyplot().subplots(figsize=(4.6, 5.0), dpi=80)
+    draw_scene(ax, scene)
+    colours = {0: "0.35", 1: "red", 2: "0.8"}   # hit: wall or shelf, target, nothing in range
+    rays = [ax.add_collection(LineCollection([], lw=0.8, linestyles=style, zorder=3))
+            for style in ("solid", "dashed")]
+    trail = ax.add_collection(LineCollection([], lw=2.0, color="navy", zorder=4))
+    agv_patch = ax.add_patch(Circle((0, 0), AGV_RADIUS, color="navy", zorder=5, label="AGV"))
+    goal = ax.add_patch(Circle((0, 0), TARGET_RADIUS, color="red", zorder=2))
+    caption = fig.text(0.5, 0.985, "", ha="center", va="top", fontsize=8, family="monospace")
+    ax.plot([], [], color="0.35", label="ray hits a wall")
+    ax.plot([], [], color="red", label="ray hits the target")
+    ax.plot([], [], color="0.8", label="ray hits nothing")
+    ax.plot([], [], color="0.35", ls="--", label="forward sensor (dashed)")
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=3, fontsize=6)
+
+    def draw(frame):
+        k, t = frame
+        ep, now = recorded[k], recorded[k][frame[1]]
+        angles = now["heading"] + RAY_OFFSETS
+        ends = now["pos"] + now["dist"][:, None] * np.stack([np.cos(angles), np.sin(angles)], 1)
+        for i, sensor in enumerate((slice(0, 10), slice(10, NUM_RAYS))):
+            rays[i].set_segments([(now["pos"], e) for e in ends[sensor]])
+            rays[i].set_color([colours[h] for h in now["hit"][sensor]])
+        past = np.array([f["pos"] for f in ep[max(0, t - 60):t + 1]])
+        past = np.concatenate([past[:1], past])   # two points at least: a segment at step 0
+        trail.set_segments(list(zip(past[:-1], past[1:])))   # the last 60 steps, older fainter
+        trail.set_alpha(np.linspace(0.05, 0.9, len(past) - 1))
+        agv_patch.center, goal.center = now["pos"], now["target"]
+        caption.set_text(f"{cfg.scene}, {cfg.algo}: episode {k + 1}/{len(recorded)}, "
+                         f"step {t:4d}\nreturn so far {now['ret']:6.3f}" + (
+                             f", r_i {now['r_i']:8.2f}" if now["r_i"] is not None else ""))
+        return [*rays, trail, agv_patch, goal, caption]
+
+    fig.tight_layout(rect=(0, 0, 1, 0.93))
+    writer, tmp = PillowWriter(fps=fps), f"{path}.{os.getpid()}.tmp.gif"   # renamed when done
+    with writer.saving(fig, tmp, dpi=fig.dpi):   # one draw per frame (FuncAnimation makes 3)
+        for frame in frames:
+            draw(frame)
+            writer.grab_frame()
+    os.replace(tmp, path)
+    pyplot().close(fig)
+    return len(frames)
+
+
 def plot_scenes(out_dir="figures", seed=0):
     """figures/scene_<name>.png for every scene in SCENES: the layout and the 17 rays at start."""
     os.makedirs(out_dir, exist_ok=True)
@@ -1673,6 +1774,95 @@ def benchmark(cfg, train_steps=51_200):
 
 
 # =============================================================================================
+# Explain: Algorithm 1 shown as it runs (--explain)
+# =============================================================================================
+
+def stats(x):
+    x = np.asarray(x, dtype=np.float64)
+    return f"mean {x.mean():.3g}, std {x.std():.3g}, min {x.min():.3g}, max {x.max():.3g}"
+
+
+def explain_line(line, **v):
+    """The lines --explain prints for one pseudocode line, from the values train() shows."""
+    if line == "1-3":
+        size = lambda net: f"{sum(p.numel() for p in net.parameters()):,} parameters"
+        return [f"theta: actor {size(v['agent'].actor)} and a log-std per force, critic "
+                f"{size(v['agent'].critic)}", f"phi (f, fixed) and phi_hat (f_hat, trained): "
+                f"{size(v['rnd'].f)} each"]
+    if line == "warm-up":
+        std = np.sqrt(v["obs_rms"].var)
+        return [f"{v['steps']:,} random decisions set the observation normaliser:",
+                f"position x mean {v['obs_rms'].mean[0]:.2f} std {std[0]:.2f}, z mean "
+                f"{v['obs_rms'].mean[2]:.2f} std {std[2]:.2f}",
+                f"Line 4: for m = 1 to M (here M = 1: this is iteration 1)"]
+    if line == "5":
+        a, r_e = v["a"], v["r_e"]
+        return [f"T_m, (T, N, ...): s_t {v['s'].shape}, s_t+1 {v['s_next'].shape}, "
+                f"a_t {a.shape}, r_e {r_e.shape}",
+                f"a_t: {stats(a)}; {np.mean(np.abs(a) > 1):.0%} outside [-1, 1] (the env clips)",
+                f"r_e: {np.sum(r_e < 0):,} x {r_e.min():.4g} (Eq. 2's step penalty), "
+                f"{np.sum(r_e > 0)} x +{R_GOAL:g} (target touched)",
+                f"{v['done'].sum()} episodes ended, {v['terminated'].sum()} of them at the target"]
+    if line == "6":
+        rms = v["obs_rms"]
+        return [f"over {rms.count:,.0f} observations now: position x mean {rms.mean[0]:.2f} "
+                f"std {np.sqrt(rms.var[0]):.2f}, ray 0 distance mean {rms.mean[11]:.2f} std "
+                f"{np.sqrt(rms.var[11]):.2f}"]
+    if line == "7-12":
+        if v["rnd"] is None:
+            return ["PPO: no intrinsic reward, the predictor is not trained (r_i = 0)"]
+        with torch.inference_mode():
+            after = v["rnd"].r_i(v["s_next_norm"]).numpy()
+        return [f"r_i, Eq. (3), on s_t+1:             {stats(v['r_i'])}",
+                f"after N_pre = {v['n_pre']} Adam steps of f_hat: {stats(after)}"]
+    if line == "13-14":
+        return [f"r_i_hat = r_i / {float(v['r_i_scale']):.4g}: {stats(v['r_i_hat'])}" if
+                v["rnd_on"] else "r_i_hat = 0 (PPO)",
+                f"r_e_hat = r_e / {float(v['r_e_scale']):.4g}: {stats(v['r_e_hat'])}",
+                "(each divides by the running std of its discounted return)"]
+    if line == "15":
+        return [f"r = {v['alpha']:g} r_e_hat + {v['beta']:g} r_i_hat:  {stats(v['r'])}"]
+    if line == "16":
+        ret, value = v["ret"], v["v"]
+        explained = 1 - np.var(ret - value) / max(np.var(ret), 1e-12)
+        return [f"advantages A_t (GAE):  {stats(v['adv'])}",
+                f"returns A_t + V(s_t): {stats(ret)}",
+                f"the critic's V(s_t) explains {explained:.0%} of the returns' variance"]
+    if line == "17-20":
+        return [f"epoch {v['epoch']}/{v['epochs']} ({v['minibatches']} minibatches), the last's "
+                f"policy loss {v['policy_loss'].item():+.4f}, value loss "
+                f"{v['value_loss'].item():.3g},", f"  entropy {v['entropy'].item():.3f}, "
+                f"approx KL (mean over the epoch) {np.mean(v['kls']):.2e}"]
+    raise ValueError(f"no explanation for line {line}")
+
+
+TITLES = {"1-3": "initialise theta, phi, phi_hat", "warm-up": "observation statistics (RND's "
+          "recipe, before line 4)", "5": "collect T_m with pi_theta", "6": "update the "
+          "observation normalisation", "7-12": "intrinsic reward and predictor training",
+          "13-14": "normalise r_i and r_e", "15": "total reward", "16": "advantages with the "
+          "value", "17-20": "E epochs of minibatches of B, Eq. (6) with Adam"}
+
+
+def explain(cfg):
+    """--explain: one iteration of Algorithm 1, printed line by line; nothing is kept."""
+    cfg = validate(dataclasses.replace(cfg, total_timesteps=math.ceil(
+        cfg.warmup_steps / cfg.num_envs) * cfg.num_envs + cfg.num_envs * cfg.num_steps))
+    print(f"Algorithm 1, one iteration: {cfg.scene}, {cfg.algo}, seed {cfg.seed}, "
+          f"T = {cfg.num_steps} decisions x N = {cfg.num_envs} envs")
+    seen = set()
+
+    def show(line, **values):
+        head = ("Lines " if "-" in line else "Line ") + line if line[0].isdigit() else line
+        if line not in seen:
+            print(f"\n{head}: {TITLES[line]}")
+            seen.add(line)
+        for text in explain_line(line, **values):
+            print("  " + text)
+    with tempfile.TemporaryDirectory() as tmp:   # the run's files go, with the folder
+        train(dataclasses.replace(cfg, out=tmp), quiet=True, explain=show)
+
+
+# =============================================================================================
 # Command line
 # =============================================================================================
 
@@ -1707,10 +1897,12 @@ def build_parser():
     options.add_argument("--overwrite", action="store_true", help="let a new run replace the "
                          "run in its directory (without it, a directory that holds a run is "
                          "refused: --resume continues it)")
-    options.add_argument("--episodes", type=int, default=100,
-                         help="episodes for --eval (default: 100)")
+    options.add_argument("--episodes", type=int, default=None,
+                         help="episodes for --eval (default: 100) or --gif (default: 1)")
     options.add_argument("--render", action="store_true",
                          help="with --eval: save a top view of the trajectories next to model.pt")
+    options.add_argument("--gif", action="store_true", help="with --eval: save episode.gif next "
+                         "to model.pt, the AGV driving and sensing (--episodes of them)")
     options.add_argument("--seeds", type=int, default=5,
                          help="seeds per algorithm for --compare (default: 5)")
     options.add_argument("--jobs", type=int, default=2, help="runs trained at a time by "
@@ -1730,6 +1922,9 @@ def build_parser():
     actions.add_argument("--benchmark", action="store_true",
                          help="print env steps/s, where a training iteration's time goes, "
                               "and training steps/s at 16, 32 and 64 envs, then exit")
+    actions.add_argument("--explain", action="store_true", help="run one iteration of "
+                         "Algorithm 1 and print what each pseudocode line produced, then exit "
+                         "(writes nothing)")
     actions.add_argument("--plot-scenes", action="store_true",
                          help="write figures/scene_<name>.png for every scene, then exit")
     return parser
@@ -1758,23 +1953,32 @@ def main(argv=None):
     parser = build_parser()
     args = parser.parse_args(argv)
     given = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config) if f.name in args}
+    if (args.render or args.gif) and not args.eval:
+        parser.error("--render and --gif draw a trained model: give --eval MODEL_PT too")
     try:
         if args.plot_scenes:
             for path in plot_scenes():
                 print("wrote", path)
         elif args.benchmark:
             benchmark(Config(**given))
+        elif args.explain:
+            explain(Config(**given))
         elif args.compare:
             study(given, args.seeds, args.jobs)
         elif args.eval:
-            if args.episodes < 1:
-                raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
-            render = os.path.join(os.path.dirname(args.eval), "trajectories.png") \
-                if args.render else None
-            if render and not os.access(os.path.dirname(render) or ".", os.W_OK):
-                raise RunError(f"cannot write {render}: the folder is read-only")
-            result = evaluate(args.eval, args.episodes, render)
-            print(f"{args.eval}: success rate {result['success_rate']:.0%} over {args.episodes}"
+            episodes = args.episodes or (1 if args.gif else 100)
+            if episodes < 1:
+                raise ValueError(f"--episodes must be at least 1, got {episodes}")
+            folder = os.path.dirname(args.eval) or "."
+            if (args.render or args.gif) and not os.access(folder, os.W_OK):
+                raise RunError(f"cannot write a figure in {folder}: the folder is read-only")
+            if args.gif:
+                gif = os.path.join(folder, "episode.gif")
+                print(f"wrote {gif} ({animate(args.eval, gif, episodes)} frames)")
+                return 0
+            render = os.path.join(folder, "trajectories.png") if args.render else None
+            result = evaluate(args.eval, episodes, render)
+            print(f"{args.eval}: success rate {result['success_rate']:.0%} over {episodes}"
                   " episodes, " + (f"mean steps to the target {result['mean_steps']:.1f}"
                                    if result["success"].any() else "none reached the target"))
             if render:

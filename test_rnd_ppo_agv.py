@@ -759,6 +759,39 @@ def test_flags_take_the_type_of_their_default():
     assert agv.flag_options(field)["action"] is agv.argparse.BooleanOptionalAction
 
 
+def test_episode_gif_has_a_frame_per_stride_of_each_episode(finished_run, tmp_path):
+    from PIL import Image
+    model = copy_run(finished_run, tmp_path / "g") / "model.pt"
+    _, _, recorded = agv.record_episodes(str(model), episodes=2)
+    lengths = [len(ep) for ep in recorded]               # steps + 1: the first obs and each next
+    assert all(f["done"] == (t == len(ep) - 1) for ep in recorded for t, f in enumerate(ep))
+    gif = tmp_path / "g" / "episode.gif"
+    seconds, fps = 1.0, 5                                 # at most 5 frames an episode
+    frames = agv.animate(str(model), str(gif), episodes=2, seconds=seconds, fps=fps)
+    expected = 0
+    for n in lengths:
+        stride = math.ceil(n / (seconds * fps))
+        expected += len(set(range(0, n, stride)) | {n - 1})
+    assert frames == expected == Image.open(gif).n_frames > 1
+    assert gif.stat().st_size < 3e6
+    assert all(f["r_i"] is not None and f["r_i"] >= 0 for ep in recorded for f in ep)
+
+
+@pytest.mark.parametrize("algo", ["rnd_ppo", "ppo"])
+def test_explain_prints_each_pseudocode_line_in_order_and_writes_nothing(algo, tmp_path,
+                                                                         monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    argv = ["--explain", "--algo", algo] + [f"--{k.replace('_', '-')}={v}" for k, v in TINY.items()]
+    assert agv.main(argv) == 0
+    out = capsys.readouterr().out
+    heads = [line.split(":")[0] for line in out.splitlines() if line and not line[0].isspace()]
+    assert heads[1:] == ["Lines 1-3", "warm-up", "Line 5", "Line 6", "Lines 7-12",
+                         "Lines 13-14", "Line 15", "Line 16", "Lines 17-20"]
+    assert [f"epoch {k}/3" in out for k in (1, 2, 3)] == [True] * 3
+    assert ("after N_pre = 4 Adam steps" in out) == (algo == "rnd_ppo")
+    assert os.listdir(tmp_path) == []                      # no runs/ folder, nothing
+
+
 # =============================================================================================
 # Run files: what happens when ... (the README's table; each test first did the harm it names)
 # =============================================================================================
