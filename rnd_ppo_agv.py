@@ -89,6 +89,16 @@ class Config:
                                "too early")
     vf_coef: float = _setting(0.5, "weight of the critic's squared error in the loss")
     max_grad_norm: float = _setting(0.5, "gradient norm clip of each PPO step")
+    norm_r_e: bool = _setting(False, "line 14 as the paper writes it: divide r_e by the running "
+                              "std of its discounted return. Off (ML-Agents' way): that std "
+                              "shrinks until the first success, whose +5 then arrives hundreds "
+                              "of times larger (README: how a run fails)")
+    adv_norm: bool = _setting(False, "normalise each minibatch's advantages to mean 0, std 1 "
+                              "(CleanRL, SB3). Off: before the first reward they are noise, and "
+                              "noise scaled up walks the policy's mean out of the action box")
+    bound_coef: float = _setting(0.5, "weight of a penalty on the policy's mean beyond [-1, 1], "
+                                 "where the env clips: beyond it, exploring noise changes "
+                                 "nothing")
     hidden: int = _setting(128, "units per hidden layer of policy and critic (ML-Agents: 128)")
     layers: int = _setting(2, "hidden layers of policy and critic (ML-Agents: 2)")
     rnd_hidden: int = _setting(64, "units per hidden layer of f and f_hat")
@@ -638,6 +648,13 @@ def gae(r, v, v_next, terminated, done, gamma, lam):
     return adv, adv + v
 
 
+def bounds_loss(mu):
+    """sum over forces of max(|mu| - 1, 0)^2, mean over the batch: 0 inside the action box.
+    The env clips actions to [-1, 1], so a mean beyond it gives the same force whatever noise is
+    drawn, and the policy gradient has nothing to pull it back; this does."""
+    return (mu.abs() - 1).clamp(min=0).pow(2).sum(-1).mean()
+
+
 def ppo_loss(logp, logp_old, adv, clip_eps):
     """Negative of Eq. (6): L = E[min(ratio A, clip(ratio, 1-eps, 1+eps) A)], ratio = Eq. (5)."""
     ratio = (logp - logp_old).exp()                                   # Eq. (5)
@@ -814,12 +831,13 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
                     rnd_opt.step()
             show("7-12", r_i=r_i, rnd=rnd if rnd_on else None, n_pre=cfg.n_pre,
                  s_next_norm=s_next_norm if rnd_on else None)
-            # Lines 13-14: normalise r_i and r_e by the running std of their discounted returns
+            # Lines 13-14: normalise r_i by the running std of its discounted return; r_e too
+            # with --norm-r-e, as the paper writes it (Config.norm_r_e says why it is off)
             r_i_hat = r_i_norm(r_i) if rnd_on else r_i
-            r_e_hat = r_e_norm(r_e)
+            r_e_hat = r_e_norm(r_e) if cfg.norm_r_e else r_e   # see Config.norm_r_e
             lap("RND and normalisers (lines 6-14)")
             show("13-14", r_i_hat=r_i_hat, r_e_hat=r_e_hat, r_i_scale=r_i_norm.scale,
-                 r_e_scale=r_e_norm.scale, rnd_on=rnd_on)
+                 r_e_scale=r_e_norm.scale if cfg.norm_r_e else None, rnd_on=rnd_on)
             # Line 15: total reward
             r = cfg.alpha * r_e_hat + beta * r_i_hat
             show("15", r=r, alpha=cfg.alpha, beta=beta)
@@ -838,7 +856,7 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
             diagnosis = dict(
                 clip_frac=float((np.abs(a) > 1).mean()), mu_abs=mu_abs,
                 std=agent.log_std.exp().mean().item(),
-                r_e_scale=float(r_e_norm.scale),
+                r_e_scale=float(r_e_norm.scale) if cfg.norm_r_e else 1.0,
                 r_i_scale=float(r_i_norm.scale) if rnd_on else float("nan"),
                 r_e_hat_max=float(np.abs(r_e_hat).max()), r_i_hat_max=float(np.abs(r_i_hat).max()),
                 explained_var=float(1 - np.var(ret - v) / max(np.var(ret), 1e-12)))
@@ -848,11 +866,13 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
                     mu, std = agent.gaussian(data["s"][mb])
                     logp_new = agent.log_prob(data["a"][mb], mu, std)
                     adv_mb = data["adv"][mb]
-                    adv_mb = (adv_mb - adv_mb.mean()) / (adv_mb.std() + 1e-8)
+                    if cfg.adv_norm:
+                        adv_mb = (adv_mb - adv_mb.mean()) / (adv_mb.std() + 1e-8)
                     policy_loss = ppo_loss(logp_new, data["logp"][mb], adv_mb, cfg.clip_eps)
                     value_loss = 0.5 * (agent.value(data["s"][mb]) - data["ret"][mb]).pow(2).mean()
                     entropy = agent.entropy(std)
-                    loss = policy_loss + cfg.vf_coef * value_loss - cfg.ent_coef * entropy
+                    loss = (policy_loss + cfg.vf_coef * value_loss - cfg.ent_coef * entropy
+                            + cfg.bound_coef * bounds_loss(mu))
                     for name, x in (("policy loss", policy_loss), ("value loss", value_loss)):
                         check_finite(name, x.item(), global_step)   # before any step
                     opt.zero_grad()
@@ -1818,8 +1838,9 @@ def explain_line(line, **v):
     if line == "13-14":
         return [f"r_i_hat = r_i / {float(v['r_i_scale']):.4g}: {stats(v['r_i_hat'])}" if
                 v["rnd_on"] else "r_i_hat = 0 (PPO)",
-                f"r_e_hat = r_e / {float(v['r_e_scale']):.4g}: {stats(v['r_e_hat'])}",
-                "(each divides by the running std of its discounted return)"]
+                f"r_e_hat = r_e / {float(v['r_e_scale']):.4g}: {stats(v['r_e_hat'])}" if
+                v["r_e_scale"] else "r_e_hat = r_e, not rescaled (--norm-r-e: as the paper)",
+                "(a scale is the running std of that reward's discounted return)"]
     if line == "15":
         return [f"r = {v['alpha']:g} r_e_hat + {v['beta']:g} r_i_hat:  {stats(v['r'])}"]
     if line == "16":

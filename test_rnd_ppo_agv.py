@@ -588,6 +588,42 @@ def test_ppo_leaves_the_predictor_untouched_and_rnd_ppo_never_trains_f(tmp_path)
                        if n.startswith("f_hat."))
 
 
+def test_bounds_loss_is_zero_inside_the_action_box_and_pulls_the_mean_back():
+    mu = torch.tensor([[0.5, -1.0], [1.5, -3.0]], requires_grad=True)
+    loss = agv.bounds_loss(mu)
+    assert loss.item() == pytest.approx((0 + 0 + 0.5 ** 2 + 2.0 ** 2) / 2)
+    loss.backward()
+    np.testing.assert_allclose(mu.grad, [[0, 0], [0.5, -2.0]])   # descent moves it inwards
+
+
+@pytest.mark.parametrize("adv_norm", [False, True])
+def test_advantages_reach_eq6_raw_or_normalised_per_minibatch(adv_norm, tmp_path, monkeypatch):
+    seen, made = [], []
+    real_gae, real_loss = agv.gae, agv.ppo_loss
+    monkeypatch.setattr(agv, "gae", lambda *a: made.append(real_gae(*a)) or made[-1])
+    monkeypatch.setattr(agv, "ppo_loss", lambda lp, old, adv, eps: seen.append(adv.clone())
+                        or real_loss(lp, old, adv, eps))
+    cfg = tiny_config(tmp_path, adv_norm=adv_norm, total_timesteps=64 + 128)
+    agv.train(cfg, quiet=True)
+    per_epoch = len(seen) // cfg.epochs
+    if adv_norm:
+        for adv in seen:
+            assert abs(adv.mean().item()) < 1e-5 and adv.std().item() == pytest.approx(1, 1e-4)
+    else:   # each epoch passes every advantage of GAE once, as it is
+        epoch = torch.cat(seen[:per_epoch]).sort().values
+        np.testing.assert_allclose(epoch, np.sort(made[0][0].ravel()), rtol=1e-6)
+
+
+def test_r_e_reaches_line_15_raw_unless_norm_r_e(tmp_path):
+    for norm in (False, True):
+        out = agv.train(tiny_config(tmp_path / str(norm), norm_r_e=norm), quiet=True)
+        rows = agv.read_metrics(os.path.join(out, "metrics.csv"))
+        if norm:
+            assert all(r["r_e_scale"] != 1 for r in rows)
+        else:   # Eq. (2)'s own values: -1/MaxStep, or +5 on a touch
+            assert all(r["r_e_scale"] == 1 and r["r_e_hat_max"] in (5.0, 1 / 2000) for r in rows)
+
+
 def test_metrics_diagnose_the_policy_and_the_reward_scales(tmp_path):
     out = agv.train(tiny_config(tmp_path), quiet=True)
     rows = agv.read_metrics(os.path.join(out, "metrics.csv"))
@@ -598,6 +634,8 @@ def test_metrics_diagnose_the_policy_and_the_reward_scales(tmp_path):
     assert first["mu_abs"] < 0.05 and first["std"] == pytest.approx(1.0, abs=1e-2)
     assert abs(first["clip_frac"] - 0.317) < 0.12
     for name in ("r_e", "r_i"):   # each scale is what that normaliser divides by, at the end
+        if name == "r_e" and not agv.Config.norm_r_e:
+            continue                                       # not rescaled: the next test
         var = ckpt[f"{name}_norm"]["rms"]["var"].item()
         assert last[f"{name}_scale"] == pytest.approx(math.sqrt(var + 1e-8), rel=1e-5)
         assert last[f"{name}_hat_max"] > 0
