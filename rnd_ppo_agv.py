@@ -1681,6 +1681,8 @@ def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
                               paper=PAPER_STEPS.get(scene, {}).get(algo),
                               final_return=np.mean([m[-1]["return_mean"] for m in ms]),
                               final_len=np.mean([m[-1]["ep_len_mean"] for m in ms]),
+                              fell=sum(bool(solved_at(m)) and m[-1]["return_mean"] < FELL_BELOW
+                                       for m in ms),
                               success=np.mean([evaluation(run_dir(c)) for c in by_algo[algo]])))
         trained = sum(c in todo for cs in by_algo.values() for c in cs)
         print(f"{scene}: {trained} runs trained, {2 * seeds - trained} reused; figures in "
@@ -1688,19 +1690,26 @@ def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
     return table
 
 
+FELL_BELOW = 4.5   # a run that reached SOLVED_RETURN and ended below this fell back for good
+
+
 def results_markdown(table):
-    """The README's results table from compare()'s rows."""
-    lines = [f"| scene | algo | steps to return {SOLVED_RETURN}: median (range), seeds that got "
-             "there | paper (one run) | final return | final episode length | deterministic success "
-             "(100 episodes) | random policy success |", "| --- " * 8 + "|"]
+    """The README's results table from compare()'s rows. The median counts every seed, one
+    that never got there as later than any (so it is "-" once half the seeds failed)."""
+    lines = [f"| scene | algo | seeds that reached {SOLVED_RETURN} | steps to it: median of all "
+             "seeds (range of those that got there) | paper (one run) | fell back below "
+             f"{FELL_BELOW} for good | final return | final episode length | deterministic "
+             "success (100 episodes) | random policy success |", "| --- " * 10 + "|"]
     for r in table:
         got = [x[0] for x in r["solved"] if x]
-        steps = (f"{np.median(got) / 1e6:.2f}M ({min(got) / 1e6:.2f}-{max(got) / 1e6:.2f}M), "
-                 f"{len(got)}/{r['seeds']}") if got else \
-            f"not within {r['budget'] / 1e6:g}M, 0/{r['seeds']}"
+        median = np.median(got + [math.inf] * (r["seeds"] - len(got)))
+        steps = (f"{median / 1e6:.2f}M" if math.isfinite(median) else "-") + (
+            f" ({min(got) / 1e6:.2f}-{max(got) / 1e6:.2f}M)" if got else
+            f" (none within {r['budget'] / 1e6:g}M)")
         paper = f"{r['paper'] / 1e6:.2f}M" if r.get("paper") else "not within 1M"
-        lines.append(f"| {r['scene']} | {r['algo']} | {steps} | {paper} | {r['final_return']:.2f} |"
-                     f" {r['final_len']:.0f} | {r['success']:.0%} | {r['random']:.0%} |")
+        lines.append(f"| {r['scene']} | {r['algo']} | {len(got)}/{r['seeds']} | {steps} | "
+                     f"{paper} | {r['fell']} | {r['final_return']:.2f} | {r['final_len']:.0f} | "
+                     f"{r['success']:.0%} | {r['random']:.0%} |")
     return "\n".join(lines) + "\n"
 
 

@@ -1068,6 +1068,16 @@ def test_run_status_tells_done_partial_and_new(tmp_path, monkeypatch):
     assert agv.run_status(dataclasses.replace(cfg, beta=0.3)) == "new"
 
 
+def test_results_table_counts_failed_seeds_in_the_median_and_runs_that_fell_back():
+    row = dict(scene="s", algo="rnd_ppo", seeds=5, budget=1e6, paper=None, fell=1,
+               final_return=4.0, final_len=100, success=0.8, random=0.1,
+               solved=[(0.2e6, 1), (0.4e6, 1), None, (0.3e6, 1), None])
+    line = agv.results_markdown([row]).splitlines()[2]
+    assert "| 3/5 | 0.40M (0.20-0.40M) |" in line and "| 1 |" in line   # median of 0.2, 0.3,
+    row["solved"] = [(0.2e6, 1), None, None, (0.3e6, 1), None]          # 0.4, inf, inf
+    assert "| 2/5 | - (0.20-0.30M) |" in agv.results_markdown([row])
+
+
 @slow
 def test_compare_trains_both_algorithms_then_reuses_them(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
@@ -1086,7 +1096,7 @@ def test_compare_trains_both_algorithms_then_reuses_them(tmp_path, monkeypatch, 
     assert [(r / "model.pt").stat().st_mtime_ns for r in runs] == stamps
     assert [r["algo"] for r in rows] == ["ppo", "rnd_ppo"]
     table = agv.results_markdown(rows)
-    assert "| simple_static | ppo | not within" in table and "0.39M" in table
+    assert "| simple_static | ppo | 0/1 | - (none within" in table and "0.39M" in table
     readme = tmp_path / "README.md"
     readme.write_text("intro\n<!-- results:start -->\nold\n<!-- results:end -->\nrest\n")
     agv.write_readme_results(table, str(readme))
