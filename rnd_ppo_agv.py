@@ -11,10 +11,12 @@ Reading order (search for a section's title):
   Section III            RunningMeanStd and RewardNormaliser, ActorCritic (pi_theta, V), RND
                          (f, f_hat, Eq. (3) r_i), gae (Eq. (4) generalised), ppo_loss (Eqs. 5-6)
   Algorithm 1            train(): lines 1-20 of the pseudocode, each block marked "Line k"
-  Run files              RunFiles: config.json, metrics.csv, model.pt, resume, Ctrl-C
-  Evaluation and figures evaluate(), novelty(), the paper's Figs. 1 and 3-8
+  Run files              RunFiles: config.json, metrics.csv, model.pt, resume, Ctrl-C, and
+                         what the program does about each fault (RunError, Interrupted)
+  Evaluation and figures evaluate(), novelty(), the paper's Figs. 1 and 3-8, episode.gif
   The study              --compare: PPO against RND-PPO over seeds, results table
   Benchmark              --benchmark
+  Explain                --explain: one iteration, what each pseudocode line produced
   Command line           main(); `python rnd_ppo_agv.py --help` lists every flag and example
 
 Run:  python rnd_ppo_agv.py --scene simple_static      (trains RND-PPO; --algo ppo: baseline)
@@ -1899,6 +1901,8 @@ def explain(cfg):
 EXAMPLES = """examples:
   python rnd_ppo_agv.py --scene simple_static         # train RND-PPO (--algo ppo: baseline)
   python rnd_ppo_agv.py --eval runs/simple_static__rnd_ppo__s1/model.pt --render
+  python rnd_ppo_agv.py --eval runs/simple_static__rnd_ppo__s1/model.pt --gif   # episode.gif
+  python rnd_ppo_agv.py --scene simple_static --explain   # Algorithm 1, line by line
   python rnd_ppo_agv.py --compare --scene all --seeds 5   # the study of the README
   python rnd_ppo_agv.py --benchmark                   # steps/s, and where the time goes
   python rnd_ppo_agv.py --plot-scenes                 # figures/scene_<name>.png"""
