@@ -2037,7 +2037,7 @@ def main(argv=None):
             print(f"run saved in {out}/ (metrics.csv, model.pt, curves.png, config.json)")
     except ValueError as e:   # a bad flag or setting: the usage form
         parser.error(str(e))
-    except (RunError, FloatingPointError) as e:   # a fault at run time: one line
+    except (RunError, FloatingPointError, OSError) as e:   # a fault at run time: one line
         print(f"error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as e:   # 130 = 128 + SIGINT, as a shell reports it
