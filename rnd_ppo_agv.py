@@ -74,8 +74,8 @@ class Config:
     out: str = _setting("", "run directory (default runs/<scene>__<algo>__s<seed>)")
     # Algorithm 1's inputs and the PPO/RND hyper-parameters
     alpha: float = _setting(1.0, "alpha, weight of the normalised extrinsic reward r_e (line 15)")
-    beta: float = _setting(0.5, "beta, weight of the normalised intrinsic reward r_i (line 15): "
-                           "higher explores more, lower exploits sooner")
+    beta: float = _setting(2.0, "beta, weight of the normalised intrinsic reward r_i (line 15): "
+                           "higher explores more, lower exploits sooner (README: the sweep)")
     n_pre: int = _setting(4, "N_pre, predictor optimisation steps per iteration (lines 7-12): "
                           "more makes visited states stop being novel sooner")
     epochs: int = _setting(3, "E, passes of PPO over T_m per iteration (line 17)")
@@ -87,8 +87,8 @@ class Config:
     lr: float = _setting(3e-4, "Adam learning rate of policy and critic, decayed linearly to 0")
     rnd_lr: float = _setting(1e-3, "Adam learning rate of the RND predictor f_hat: higher makes "
                              "visited places lose their novelty sooner (ML-Agents uses 1e-4)")
-    ent_coef: float = _setting(5e-3, "entropy bonus: keeps the policy's noise from collapsing "
-                               "too early")
+    ent_coef: float = _setting(0.01, "entropy bonus: keeps the policy's noise from collapsing "
+                               "too early (ML-Agents: 5e-3; README: the sweep)")
     vf_coef: float = _setting(0.5, "weight of the critic's squared error in the loss")
     max_grad_norm: float = _setting(0.5, "gradient norm clip of each PPO step")
     norm_r_e: bool = _setting(False, "line 14 as the paper writes it: divide r_e by the running "

@@ -656,7 +656,7 @@ def test_short_training_beats_a_random_policy(tmp_path, monkeypatch):
     while len(random_returns) < 64:
         *_, info = arena.step(rng.uniform(-1, 1, (32, 2)))
         random_returns += list(info["episode"]["r"][info["_episode"]])
-    cfg = agv.Config(scene="room", num_envs=16, total_timesteps=40_000, out=str(tmp_path))
+    cfg = agv.Config(scene="room", num_envs=16, total_timesteps=80_000, out=str(tmp_path))
     out = agv.train(cfg, quiet=True)
     rows = agv.read_metrics(os.path.join(out, "metrics.csv"))
     assert rows[-1]["return_mean"] > np.mean(random_returns) + 1.0
