@@ -205,8 +205,9 @@ class Scene:
 
 @functools.lru_cache(maxsize=None)   # once per layout: an arena is built many times
 def warn_if_unreachable(scene):
-    """A warning for every target that the AGV cannot touch from the start (a flood fill)."""
-    reach, centres = reachable_cells(scene)
+    """A warning for every target that the AGV cannot touch from the start (a flood fill over
+    cells of 10 cm, coarser in arenas over 20 m so that it stays quick: side / 200)."""
+    reach, centres = reachable_cells(scene, res=max(0.1, scene.side / 200))
     for target in scene.targets:
         if not (reach & (np.hypot(*(centres - np.array(target)[:, None, None]))
                          <= AGV_RADIUS + TARGET_RADIUS)).any():
