@@ -1417,16 +1417,20 @@ def record_episodes(model_path, episodes=1, seed=0):
     return cfg, scene, recorded
 
 
+GIF_SECONDS = 25.0   # the longest a whole episode.gif plays: about 2.5 MB at 15 frames/s
+
+
 def animate(model_path, path, episodes=1, seed=0, seconds=10.0, fps=15):
     """episode.gif: the trained AGV driving, its fading trail, the episode's target and its 17
     rays coloured by what they hit (solid: the 360-degree sensor; dashed: the forward one),
     with the step, the return so far and r_i. Every `stride`-th step is drawn, so that an
-    episode plays in at most `seconds`. Returns the number of frames."""
+    episode plays in at most `seconds`, and all of them in at most GIF_SECONDS (which keeps the
+    file under about 3 MB). Returns the number of frames."""
     from matplotlib.animation import PillowWriter
     from matplotlib.collections import LineCollection
     from matplotlib.patches import Circle
     cfg, scene, recorded = record_episodes(model_path, episodes, seed)
-    frames = []
+    seconds, frames = min(seconds, GIF_SECONDS / episodes), []
     for k, ep in enumerate(recorded):   # the last step of each episode is always shown
         stride = max(1, math.ceil(len(ep) / (seconds * fps)))
         frames += [(k, t) for t in sorted(set(range(0, len(ep), stride)) | {len(ep) - 1})]
