@@ -73,7 +73,8 @@ class Config:
     device: str = _setting("auto", "auto, cpu or cuda (auto takes cuda when there is one)")
     out: str = _setting("", "run directory (default runs/<scene>__<algo>__s<seed>)")
     # Algorithm 1's inputs and the PPO/RND hyper-parameters
-    alpha: float = _setting(1.0, "alpha, weight of the normalised extrinsic reward r_e (line 15)")
+    alpha: float = _setting(1.0, "alpha, weight of the extrinsic reward r_e_hat (line 15; r_e "
+                            "itself unless --norm-r-e)")
     beta: float = _setting(2.0, "beta, weight of the normalised intrinsic reward r_i (line 15): "
                            "higher explores more, lower exploits sooner (README: the sweep)")
     n_pre: int = _setting(4, "N_pre, predictor optimisation steps per iteration (lines 7-12): "
@@ -207,12 +208,17 @@ class Scene:
 def warn_if_unreachable(scene):
     """A warning for every target that the AGV cannot touch from the start (a flood fill over
     cells of 10 cm, coarser in arenas over 20 m so that it stays quick: side / 200)."""
-    reach, centres = reachable_cells(scene, res=max(0.1, scene.side / 200))
     for target in scene.targets:
-        if not (reach & (np.hypot(*(centres - np.array(target)[:, None, None]))
-                         <= AGV_RADIUS + TARGET_RADIUS)).any():
+        if not can_touch(scene, target, res=max(0.1, scene.side / 200)):
             warnings.warn(f"scene {scene.name!r}: the AGV cannot reach target {target} from "
                           "the start: the shelves leave no way wide enough", stacklevel=3)
+
+
+def can_touch(scene, target, res=0.1):
+    """Whether the AGV's centre can get within touching distance of `target` from the start."""
+    reach, (x, z) = reachable_cells(scene, res)
+    return bool((reach & (np.hypot(x - target[0], z - target[1])
+                          <= AGV_RADIUS + TARGET_RADIUS)).any())
 
 
 def reachable_cells(scene, res=0.1):
@@ -651,6 +657,12 @@ def gae(r, v, v_next, terminated, done, gamma, lam):
     return adv, adv + v
 
 
+def explained_variance(ret, v):
+    """1 - Var(returns - V) / Var(returns): 1 for a perfect critic, 0 for one no better than
+    the mean, negative for a worse one."""
+    return float(1 - np.var(ret - v) / max(np.var(ret), 1e-12))
+
+
 def bounds_loss(mu):
     """sum over forces of max(|mu| - 1, 0)^2, mean over the batch: 0 inside the action box.
     The env clips actions to [-1, 1], so a mean beyond it gives the same force whatever noise is
@@ -837,7 +849,7 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
             # Lines 13-14: normalise r_i by the running std of its discounted return; r_e too
             # with --norm-r-e, as the paper writes it (Config.norm_r_e says why it is off)
             r_i_hat = r_i_norm(r_i) if rnd_on else r_i
-            r_e_hat = r_e_norm(r_e) if cfg.norm_r_e else r_e   # see Config.norm_r_e
+            r_e_hat = r_e_norm(r_e) if cfg.norm_r_e else r_e
             lap("RND and normalisers (lines 6-14)")
             show("13-14", r_i_hat=r_i_hat, r_e_hat=r_e_hat, r_i_scale=r_i_norm.scale,
                  r_e_scale=r_e_norm.scale if cfg.norm_r_e else None, rnd_on=rnd_on)
@@ -862,7 +874,7 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
                 r_e_scale=float(r_e_norm.scale) if cfg.norm_r_e else 1.0,
                 r_i_scale=float(r_i_norm.scale) if rnd_on else float("nan"),
                 r_e_hat_max=float(np.abs(r_e_hat).max()), r_i_hat_max=float(np.abs(r_i_hat).max()),
-                explained_var=float(1 - np.var(ret - v) / max(np.var(ret), 1e-12)))
+                explained_var=explained_variance(ret, v))
             for epoch in range(cfg.epochs):
                 kls = []
                 for mb in torch.as_tensor(rng.permutation(T * N)).split(cfg.batch_size):
@@ -1451,7 +1463,8 @@ def animate(model_path, path, episodes=1, seed=0, seconds=10.0, fps=15):
 
     def draw(frame):
         k, t = frame
-        ep, now = recorded[k], recorded[k][frame[1]]
+        ep = recorded[k]
+        now = ep[t]
         angles = now["heading"] + RAY_OFFSETS
         ends = now["pos"] + now["dist"][:, None] * np.stack([np.cos(angles), np.sin(angles)], 1)
         for i, sensor in enumerate((slice(0, 10), slice(10, NUM_RAYS))):
@@ -1465,7 +1478,6 @@ def animate(model_path, path, episodes=1, seed=0, seconds=10.0, fps=15):
         caption.set_text(f"{cfg.scene}, {cfg.algo}: episode {k + 1}/{len(recorded)}, "
                          f"step {t:4d}\nreturn so far {now['ret']:6.3f}" + (
                              f", r_i {now['r_i']:8.2f}" if now["r_i"] is not None else ""))
-        return [*rays, trail, agv_patch, goal, caption]
 
     fig.tight_layout(rect=(0, 0, 1, 0.93))
     writer, tmp = PillowWriter(fps=fps), f"{path}.{os.getpid()}.tmp.gif"   # renamed when done
@@ -1860,11 +1872,10 @@ def explain_line(line, **v):
     if line == "15":
         return [f"r = {v['alpha']:g} r_e_hat + {v['beta']:g} r_i_hat:  {stats(v['r'])}"]
     if line == "16":
-        ret, value = v["ret"], v["v"]
-        explained = 1 - np.var(ret - value) / max(np.var(ret), 1e-12)
         return [f"advantages A_t (GAE):  {stats(v['adv'])}",
-                f"returns A_t + V(s_t): {stats(ret)}",
-                f"the critic's V(s_t) explains {explained:.0%} of the returns' variance"]
+                f"returns A_t + V(s_t): {stats(v['ret'])}",
+                f"the critic's V(s_t) explains {explained_variance(v['ret'], v['v']):.0%} of "
+                "the returns' variance"]
     if line == "17-20":
         return [f"epoch {v['epoch']}/{v['epochs']} ({v['minibatches']} minibatches), the last's "
                 f"policy loss {v['policy_loss'].item():+.4f}, value loss "

@@ -83,12 +83,6 @@ def segment_blocked(a, b, box, samples=2000):
     return bool(((p[:, 0] > x0) & (p[:, 0] < x1) & (p[:, 1] > z0) & (p[:, 1] < z1)).any())
 
 
-def reached(scene, point, res=0.1):
-    """Whether the AGV's centre can get within touching distance of `point` (flood fill)."""
-    reach, (x, z) = agv.reachable_cells(scene, res)
-    return bool((reach & (np.hypot(x - point[0], z - point[1]) <= 1.0)).any())
-
-
 @pytest.mark.parametrize("name", list(PAPER))
 def test_shelves_block_every_straight_path_and_leave_every_target_reachable(name):
     scene = agv.SCENES[name]
@@ -97,7 +91,7 @@ def test_shelves_block_every_straight_path_and_leave_every_target_reachable(name
         # (a) the straight line from the start is blocked by a shelf
         assert any(segment_blocked(scene.start, target, s) for s in scene.shelves), target
         # (b) a path of AGV-clear cells leads from the start to the target
-        assert reached(scene, target), f"{name}: target {target} unreachable"
+        assert agv.can_touch(scene, target), f"{name}: target {target} unreachable"
         # (c) neither start nor target overlaps a shelf
         for shelf in scene.shelves:
             assert agv.box_distance(target, shelf) > agv.TARGET_RADIUS
@@ -109,14 +103,14 @@ def test_an_unreachable_target_is_found_and_warned_about():
     scene = open_scene(shelves=((-10.0, 2.0, 10.0, 3.0),))
     with pytest.warns(UserWarning, match="cannot reach target"):
         agv.AGVArena(scene)
-    assert not reached(scene, scene.targets[0])
+    assert not agv.can_touch(scene, scene.targets[0])
     # A gap of 1.2 m lets the AGV (1 m wide, with skin 1.08 m) through; one of 1.0 m does not.
     for gap, passes in ((1.2, True), (1.0, False)):
         scene = open_scene(shelves=((-10.0, 2.0, -gap / 2, 3.0), (gap / 2, 2.0, 10.0, 3.0)))
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             agv.AGVArena(scene)
-        assert reached(scene, scene.targets[0]) == passes and bool(caught) != passes
+        assert agv.can_touch(scene, scene.targets[0]) == passes and bool(caught) != passes
 
 
 def test_bad_user_scenes_are_refused():
