@@ -130,10 +130,11 @@ DAMPING = (1.0 - FORCE_MAX * PHYSICS_DT / (AGV_MASS * TOP_SPEED)) ** (1.0 / PHYS
 HEADING_MIN_SPEED = 0.05  # m/s; below this the forward sensor keeps its last heading
 WALL_THICKNESS = 1.0
 # pymunk finds a contact only once bodies overlap, so a fast AGV sinks up to one physics step
-# (TOP_SPEED * PHYSICS_DT = 8 cm) into a wall before it is pushed back. Walls and shelves get a
-# thin collision skin, like PhysX's contact offset in Unity, so the AGV stays out of the box
-# the rays see.
-CONTACT_SKIN = 0.04
+# into a box before it is pushed back. Full force on both axes drives it at TOP_SPEED * sqrt(2)
+# = 5.66 m/s, and against a shelf's corner all of that speed is along the contact normal. So
+# walls and shelves get a collision skin of one such step (11 cm), like PhysX's contact offset
+# in Unity: the AGV stays out of the boxes the rays see, whichever way it drives.
+CONTACT_SKIN = math.hypot(TOP_SPEED, TOP_SPEED) * PHYSICS_DT
 R_GOAL = 5.0              # Eq. (2): reward on the decision that touches the target
 WALL, AGV, TARGET = 1, 2, 3  # pymunk collision types; also categories 1 << type for filters
 

@@ -104,8 +104,10 @@ def test_an_unreachable_target_is_found_and_warned_about():
     with pytest.warns(UserWarning, match="cannot reach target"):
         agv.AGVArena(scene)
     assert not agv.can_touch(scene, scene.targets[0])
-    # A gap of 1.2 m lets the AGV (1 m wide, with skin 1.08 m) through; one of 1.0 m does not.
-    for gap, passes in ((1.2, True), (1.0, False)):
+    # A gap wider than the AGV and the skins on both sides (1 + 2 x 0.11 m) by more than the
+    # search's 10 cm cells lets it through; one a little narrower does not.
+    width = 2 * (agv.AGV_RADIUS + agv.CONTACT_SKIN)
+    for gap, passes in ((width + 0.15, True), (width - 0.05, False)):
         scene = open_scene(shelves=((-10.0, 2.0, -gap / 2, 3.0), (gap / 2, 2.0, 10.0, 3.0)))
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
@@ -170,20 +172,29 @@ def test_one_decision_holds_the_force_for_five_physics_steps():
 
 
 @slow
-@pytest.mark.parametrize("name", ["simple_static", "complex_static"])
-def test_random_full_forces_never_leave_the_arena_or_enter_a_shelf(name):
-    scene, n = agv.SCENES[name], 64
-    arena = agv.AGVArena(scene, num_envs=n, seed=0)
-    arena.reset()
-    rng = np.random.default_rng(0)
-    worst = 0.0
-    for _ in range(100_000 // n + 1):
-        arena.step(rng.choice([-1.0, 1.0], size=(n, 2)))   # maximal forces, random directions
-        p = arena.positions
-        assert (np.abs(p) <= scene.side / 2 - agv.AGV_RADIUS + 0.05).all()
-        for box in scene.shelves:
-            d = np.array([agv.box_distance(q, box) for q in p])
-            worst = max(worst, (agv.AGV_RADIUS - d).max())
+@pytest.mark.parametrize("name", ["simple_static", "complex_dynamic"])
+def test_full_diagonal_forces_never_leave_the_arena_or_sink_into_a_shelf(name):
+    # Full force on both axes, each copy holding a direction for ~10 decisions: the AGV reaches
+    # TOP_SPEED * sqrt(2) and hits shelf corners head-on. It may dent a box by at most 5 cm
+    # (measured at decision boundaries, 3 x 64 copies x ~100k decisions).
+    scene, n, worst, fastest = agv.SCENES[name], 64, 0.0, 0.0
+    boxes = np.array(scene.shelves)
+    for seed in range(3):
+        arena = agv.AGVArena(scene, num_envs=n, seed=seed)
+        arena.reset()
+        rng = np.random.default_rng(seed)
+        a = rng.choice([-1.0, 1.0], size=(n, 2))
+        for _ in range(100_000 // n + 1):
+            turn = rng.random(n) < 0.1
+            a[turn] = rng.choice([-1.0, 1.0], size=(turn.sum(), 2))
+            arena.step(a)
+            p = arena.positions
+            fastest = max(fastest, np.hypot(*arena.velocities.T).max())
+            assert (np.abs(p) <= scene.side / 2 - agv.AGV_RADIUS + 0.05).all()
+            dx = np.maximum(np.maximum(boxes[:, 0] - p[:, None, 0], 0), p[:, None, 0] - boxes[:, 2])
+            dz = np.maximum(np.maximum(boxes[:, 1] - p[:, None, 1], 0), p[:, None, 1] - boxes[:, 3])
+            worst = max(worst, (agv.AGV_RADIUS - np.hypot(dx, dz)).max())
+    assert fastest > 0.99 * math.sqrt(2) * agv.TOP_SPEED   # it did drive diagonally at full speed
     assert worst <= 0.05
 
 
