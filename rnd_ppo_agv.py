@@ -102,6 +102,9 @@ class Config:
     bound_coef: float = _setting(0.5, "weight of a penalty on the policy's mean beyond [-1, 1], "
                                  "where the env clips: beyond it, exploring noise changes "
                                  "nothing")
+    std_max: float = _setting(0.0, "largest std of the policy's Gaussian (0: no cap). Beyond "
+                              "the action box's width, more noise is clipped away rather than "
+                              "explored, yet the entropy bonus still pays for it")
     hidden: int = _setting(128, "units per hidden layer of policy and critic (ML-Agents: 128)")
     layers: int = _setting(2, "hidden layers of policy and critic (ML-Agents: 2)")
     rnd_hidden: int = _setting(64, "units per hidden layer of f and f_hat")
@@ -262,6 +265,10 @@ SIMPLE_SHELVES = ((-8.0, -5.0, -3.0, -4.0), (-0.5, -7.5, 0.5, 1.0),
 COMPLEX_SHELVES = ((-18.0, -6.0, -8.0, -5.0), (-4.0, -18.0, -3.0, -4.0), (6.0, -14.0, 7.0, 8.0),
                    (-12.0, 4.0, 2.0, 5.0), (10.0, 8.0, 18.0, 9.0), (-16.0, 10.0, -10.0, 11.0),
                    (10.0, -10.0, 18.0, -9.0))
+MAZE_SHELVES = ((-10.0, -4.0, 6.5, -3.0),   # bottom aisle: the way up is at its far right
+                (-6.5, 3.0, 10.0, 4.0),     # middle aisle: the way up is at its far left
+                (-1.0, -1.0, 0.0, 3.0),     # a rack under it: the bay on its right is a dead end
+                (3.0, 6.0, 4.0, 10.0))      # top aisle: round one more rack to the target
 SCENES = {s.name: s for s in [
     Scene("simple_static", 20.0, (-5.0, -8.0), ((5.0, -1.5),), SIMPLE_SHELVES, 2000, 20.0),
     Scene("simple_dynamic", 20.0, (-5.0, -8.0), ((5.0, -1.5), (-8.0, -1.0)), SIMPLE_SHELVES,
@@ -269,6 +276,10 @@ SCENES = {s.name: s for s in [
     Scene("complex_static", 40.0, (-12.0, -16.0), ((17.0, 15.0),), COMPLEX_SHELVES, 3000, 40.0),
     Scene("complex_dynamic", 40.0, (-12.0, -16.0), ((15.0, 2.0), (15.0, -17.0), (-17.0, 15.0)),
           COMPLEX_SHELVES, 4000, 40.0),
+    # Beyond the paper, a scene that needs exploration: three aisles joined at alternate ends,
+    # about 55 m of driving for 22 m as the crow flies, and a dead-end bay right under the
+    # target that a greedy driver heads for. A random policy never gets there (0 of 200).
+    Scene("warehouse_maze", 20.0, (-8.0, -8.0), ((8.0, 7.0),), MAZE_SHELVES, 3000, 20.0),
 ]}
 
 
@@ -590,11 +601,12 @@ class ActorCritic(nn.Module):
     log-prob, so Eq. (5)'s ratio compares probabilities of the same action.
     """
 
-    def __init__(self, hidden=128, layers=2):
+    def __init__(self, hidden=128, layers=2, std_max=0.0):
         super().__init__()
         self.actor = MLP([OBS_DIM] + [hidden] * layers + [2], out_gain=0.01)
         self.critic = MLP([OBS_DIM] + [hidden] * layers + [1], out_gain=1.0)
         self.log_std = nn.Parameter(torch.zeros(2))
+        self.log_std_max = math.log(std_max) if std_max > 0 else math.inf
 
     def value(self, s):
         return self.critic(s).squeeze(-1)
@@ -604,7 +616,12 @@ class ActorCritic(nn.Module):
         torch.distributions.Normal: the two functions below are its formulas written out,
         which cost less than the object and give the same numbers, bit for bit."""
         mu = self.actor(s)
-        return mu, self.log_std.exp().expand_as(mu)
+        return mu, self.std().expand_as(mu)
+
+    def std(self):
+        """The std of each force: exp(log_std), at most std_max. A log_std pushed past the cap
+        gets no gradient through the clamp, so the std stays at the cap from then on."""
+        return self.log_std.clamp(max=self.log_std_max).exp()
 
     @staticmethod
     def log_prob(a, mu, std):
@@ -684,7 +701,7 @@ def ppo_loss(logp, logp_old, adv, clip_eps):
 def make_networks(cfg, device="cpu"):
     """The actor-critic (theta) and RND's f (phi) and f_hat (phi_hat), seeded by cfg.seed."""
     torch.manual_seed(cfg.seed)
-    return (ActorCritic(cfg.hidden, cfg.layers).to(device),
+    return (ActorCritic(cfg.hidden, cfg.layers, cfg.std_max).to(device),
             RND(cfg.rnd_hidden, cfg.rnd_k).to(device))
 
 
@@ -712,7 +729,7 @@ def validate(cfg, scene=None):
         if getattr(cfg, name) < 1:
             problems.append(f"{name} must be at least 1, got {getattr(cfg, name)}")
     for name in ("seed", "n_pre", "warmup_steps", "alpha", "beta", "lr", "rnd_lr", "ent_coef",
-                 "vf_coef", "max_grad_norm", "clip_eps"):
+                 "vf_coef", "max_grad_norm", "clip_eps", "bound_coef", "std_max"):
         if not getattr(cfg, name) >= 0:
             problems.append(f"{name} must be >= 0, got {getattr(cfg, name)}")
     for name in ("gamma", "gae_lambda"):
@@ -871,7 +888,7 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
                 mu_abs = agent.actor(data["s"]).abs().mean().item()
             diagnosis = dict(
                 clip_frac=float((np.abs(a) > 1).mean()), mu_abs=mu_abs,
-                std=agent.log_std.exp().mean().item(),
+                std=agent.std().mean().item(),
                 r_e_scale=float(r_e_norm.scale) if cfg.norm_r_e else 1.0,
                 r_i_scale=float(r_i_norm.scale) if rnd_on else float("nan"),
                 r_e_hat_max=float(np.abs(r_e_hat).max()), r_i_hat_max=float(np.abs(r_i_hat).max()),
@@ -1677,8 +1694,9 @@ def random_success(scene, episodes=100, seed=0):
 
 def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
     """--compare: trains PPO and RND-PPO on seeds 1..seeds of each scene (reusing finished
-    runs, resuming partial ones), draws figures/<scene>_curves.png and, for the complex scenes,
-    the trajectory and novelty figures, and returns the rows of the results table."""
+    runs, resuming partial ones), draws figures/<scene>_curves.png and, for the complex scenes
+    and the maze, the trajectory and novelty figures, and returns the rows of the results
+    table."""
     runs = {scene: study_runs(cfg, scene, seeds) for scene in scenes}
     todo = [c for r in runs.values() for cs in r.values() for c in cs if run_status(c) != "done"]
     run_all(todo, jobs)
@@ -1690,7 +1708,7 @@ def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
                    for algo, cs in by_algo.items()}
         plot_study_curves(metrics, os.path.join(fig_dir, f"{name}_curves.png"),
                           f"{name}: {seeds} seeds, {cfg.total_timesteps:,} steps each")
-        if scene.startswith("complex"):
+        if not scene.startswith("simple"):   # the scenes where the way is long
             plot_training_trajectories({a: run_dir(cs[0]) for a, cs in by_algo.items()},
                                        os.path.join(fig_dir, f"{name}_trajectories.png"))
             plot_novelty_maps(run_dir(by_algo["rnd_ppo"][0]),
@@ -1726,7 +1744,8 @@ def results_markdown(table):
         steps = (f"{median / 1e6:.2f}M" if math.isfinite(median) else "-") + (
             f" ({min(got) / 1e6:.2f}-{max(got) / 1e6:.2f}M)" if got else
             f" (none within {r['budget'] / 1e6:g}M)")
-        paper = f"{r['paper'] / 1e6:.2f}M" if r.get("paper") else "not within 1M"
+        paper = f"{r['paper'] / 1e6:.2f}M" if r.get("paper") else \
+            "not within 1M" if r["scene"] in PAPER_STEPS else "not in the paper"
         lines.append(f"| {r['scene']} | {r['algo']} | {len(got)}/{r['seeds']} | {steps} | "
                      f"{paper} | {r['fell']} | {r['final_return']:.2f} | {r['final_len']:.0f} | "
                      f"{r['success']:.0%} | {r['random']:.0%} |")
@@ -1987,7 +2006,7 @@ def study(given, seeds, jobs):
         raise ValueError("--compare writes runs/<scene>__<algo>__s<seed>/; drop --out")
     if seeds < 1 or jobs < 1:
         raise ValueError(f"--seeds and --jobs must be at least 1, got {seeds} and {jobs}")
-    scenes = list(PAPER_STEPS) if given.get("scene") == "all" else \
+    scenes = list(SCENES) if given.get("scene") == "all" else \
         [given.get("scene", Config.scene)]
     cfg = Config(**{**given, "total_timesteps": given.get("total_timesteps", STUDY_STEPS)})
     for scene in scenes:
@@ -1995,7 +2014,7 @@ def study(given, seeds, jobs):
     table = results_markdown(compare(cfg, scenes, seeds, jobs))
     tag = study_tag(cfg)
     write_atomic(os.path.join("figures", f"results{tag}.md"), lambda f: f.write(table.encode()))
-    if not tag and seeds == 5 and len(scenes) == len(PAPER_STEPS):
+    if not tag and seeds == 5 and len(scenes) == len(SCENES):
         write_readme_results(table)   # the README shows the study of its own settings only
     print(table)
 

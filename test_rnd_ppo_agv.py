@@ -49,7 +49,7 @@ def drive_to_target(arena, gain=1.0):
 # =============================================================================================
 
 def test_scenes_match_the_paper():
-    assert list(agv.SCENES) == list(PAPER)
+    assert list(agv.SCENES) == list(PAPER) + ["warehouse_maze"]   # the paper's four, then ours
     for name, (start, targets, max_steps, side) in PAPER.items():
         s = agv.SCENES[name]
         assert s.start == start and list(s.targets) == targets
@@ -83,10 +83,10 @@ def segment_blocked(a, b, box, samples=2000):
     return bool(((p[:, 0] > x0) & (p[:, 0] < x1) & (p[:, 1] > z0) & (p[:, 1] < z1)).any())
 
 
-@pytest.mark.parametrize("name", list(PAPER))
+@pytest.mark.parametrize("name", list(agv.SCENES))
 def test_shelves_block_every_straight_path_and_leave_every_target_reachable(name):
     scene = agv.SCENES[name]
-    assert len(scene.shelves) >= (3 if name.startswith("simple") else 6)
+    assert len(scene.shelves) >= (6 if name.startswith("complex") else 3)
     for target in scene.targets:
         # (a) the straight line from the start is blocked by a shelf
         assert any(segment_blocked(scene.start, target, s) for s in scene.shelves), target
@@ -96,6 +96,28 @@ def test_shelves_block_every_straight_path_and_leave_every_target_reachable(name
         for shelf in scene.shelves:
             assert agv.box_distance(target, shelf) > agv.TARGET_RADIUS
             assert agv.box_distance(scene.start, shelf) > agv.AGV_RADIUS
+
+
+def test_the_maze_is_a_long_way_round_that_a_random_policy_never_finishes():
+    scene = agv.SCENES["warehouse_maze"]
+    # The shortest way (over the flood fill's 10 cm cells, in steps of one cell along x or z)
+    # is over twice the straight distance: grow the reachable set from the start, one cell
+    # per step, until it touches the target.
+    reachable, (x, z) = agv.reachable_cells(scene)
+    touch = np.hypot(x - scene.targets[0][0], z - scene.targets[0][1]) <= 1.0
+    reach = np.zeros_like(reachable)
+    reach[tuple(((np.array(scene.start) + 10) / 0.1).astype(int))] = True
+    cells = 0
+    while not (reach & touch).any():
+        grown = reach.copy()
+        grown[1:] |= reach[:-1]
+        grown[:-1] |= reach[1:]
+        grown[:, 1:] |= reach[:, :-1]
+        grown[:, :-1] |= reach[:, 1:]
+        reach, cells = grown & reachable, cells + 1
+    assert cells * 0.1 > 2 * math.dist(scene.start, scene.targets[0])
+    # and the reward is as sparse as can be: 100 episodes of the untrained policy's noise
+    assert agv.random_success(scene, episodes=100) == 0.0
 
 
 def test_an_unreachable_target_is_found_and_warned_about():
@@ -413,7 +435,7 @@ def test_scene_pictures_show_each_layout(tmp_path):
     import matplotlib.image
     paths = agv.plot_scenes(tmp_path)
     assert sorted(os.path.basename(p) for p in paths) == sorted(
-        f"scene_{n}.png" for n in PAPER)
+        f"scene_{n}.png" for n in agv.SCENES)
     for p in paths:
         img = matplotlib.image.imread(p)[..., :3]
         assert img.shape[:2] == (660, 572)            # 5.2 x 6.0 inches at 110 dpi
@@ -599,6 +621,19 @@ def test_bounds_loss_is_zero_inside_the_action_box_and_pulls_the_mean_back():
     assert loss.item() == pytest.approx((0 + 0 + 0.5 ** 2 + 2.0 ** 2) / 2)
     loss.backward()
     np.testing.assert_allclose(mu.grad, [[0, 0], [0.5, -2.0]])   # descent moves it inwards
+
+
+def test_std_max_caps_the_policy_noise_and_the_entropy_bonus_cannot_pass_it():
+    s = torch.randn(8, agv.OBS_DIM)
+    free, capped = agv.ActorCritic(hidden=16), agv.ActorCritic(hidden=16, std_max=1.0)
+    for agent in (free, capped):
+        with torch.no_grad():
+            agent.log_std.copy_(torch.tensor([-0.5, 0.5]))   # std 0.61 and 1.65
+        agent.entropy(agent.gaussian(s)[1]).backward()
+    np.testing.assert_allclose(free.gaussian(s)[1][0].detach(), np.exp([-0.5, 0.5]), rtol=1e-6)
+    np.testing.assert_allclose(capped.gaussian(s)[1][0].detach(), [np.exp(-0.5), 1.0], rtol=1e-6)
+    np.testing.assert_allclose(free.log_std.grad, [1.0, 1.0])   # d entropy / d log_std
+    np.testing.assert_allclose(capped.log_std.grad, [1.0, 0.0])  # nothing pushes past the cap
 
 
 @pytest.mark.parametrize("adv_norm", [False, True])
