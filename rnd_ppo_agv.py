@@ -590,7 +590,7 @@ class MLP(nn.Sequential):
 
     def forward(self, x):
         for layer, act in zip(self.linears, self.acts):   # every layer but the last
-            x = act(nn.functional.linear(x, layer.weight, layer.bias))
+            x = act.forward(nn.functional.linear(x, layer.weight, layer.bias))
         return nn.functional.linear(x, self.linears[-1].weight, self.linears[-1].bias)
 
 
@@ -635,10 +635,9 @@ class ActorCritic(nn.Module):
         return (0.5 + 0.5 * math.log(2 * math.pi) + std.log()).sum(-1).mean()
 
     def act(self, s):
-        """Sample a ~ pi(.|s); returns a, log pi(a|s), V(s) (used while collecting T_m)."""
+        """Sample a ~ pi(.|s), the decision while collecting T_m (line 5)."""
         mu, std = self.gaussian(s)
-        a = mu + std * torch.randn_like(mu)
-        return a, self.log_prob(a, mu, std), self.value(s)
+        return mu + std * torch.randn_like(mu)
 
 
 class RND(nn.Module):
@@ -779,7 +778,8 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
 
     # Lines 1-3: initialise theta (policy and critic), phi (f, fixed) and phi_hat (f_hat).
     agent, rnd = make_networks(cfg, device)
-    opt = torch.optim.Adam(agent.parameters(), lr=cfg.lr, eps=1e-5, fused=True)
+    params = list(agent.parameters())
+    opt = torch.optim.Adam(params, lr=cfg.lr, eps=1e-5, fused=True)
     rnd_opt = torch.optim.Adam(rnd.f_hat.parameters(), lr=cfg.rnd_lr, fused=True)
     obs_rms = RunningMeanStd(OBS_DIM)
     r_e_norm, r_i_norm = RewardNormaliser(N, cfg.gamma), RewardNormaliser(N, cfg.gamma)
@@ -818,15 +818,13 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
             s = np.zeros((T, N, OBS_DIM), np.float32)
             s_next = np.zeros((T, N, OBS_DIM), np.float32)   # the final obs where an episode ended
             a = np.zeros((T, N, 2), np.float32)
-            r_e, logp, v, v_final = np.zeros((4, T, N))       # v_final: V(s_t+1) at a truncation
+            r_e, v_final = np.zeros((2, T, N))                # v_final: V(s_t+1) at a truncation
             terminated, done = np.zeros((T, N), bool), np.zeros((T, N), bool)
             lap("bookkeeping")
             for t in range(T):
                 s_t = s_norm(obs)
                 with torch.inference_mode():
-                    a_t, logp_t, v_t = agent.act(s_t)
-                s[t], a[t] = s_t.cpu().numpy(), a_t.cpu().numpy()
-                logp[t], v[t] = logp_t.cpu().numpy(), v_t.cpu().numpy()
+                    s[t], a[t] = s_t.cpu().numpy(), agent.act(s_t).cpu().numpy()
                 lap("policy forward")
                 obs, r_e[t], terminated[t], truncated, info = arena.step(a[t])  # env clips a
                 lap("env")
@@ -838,7 +836,14 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
                 for i in np.flatnonzero(info["_episode"]):   # TRY NOT TO MODIFY: episode stats
                     episodes.append((float(info["episode"]["r"][i]), int(info["episode"]["l"][i]),
                                      bool(terminated[t, i])))
+            # log pi(a_t|s_t) and V(s_t) of the policy that acted, for all of T_m in one pass: the
+            # same numbers as T passes of N states each, at a fraction of the cost
             with torch.inference_mode():
+                s_all = torch.as_tensor(s.reshape(T * N, OBS_DIM), device=device)
+                mu_old, std_old = agent.gaussian(s_all)
+                logp = agent.log_prob(torch.as_tensor(a.reshape(T * N, 2), device=device),
+                                      mu_old, std_old).cpu().numpy().reshape(T, N)
+                v = agent.value(s_all).cpu().numpy().reshape(T, N).astype(np.float64)
                 v_last = agent.value(s_norm(obs)).cpu().numpy()
             lap("policy forward")
             show("5", s=s, s_next=s_next, a=a, r_e=r_e, terminated=terminated, done=done)
@@ -884,10 +889,8 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
                                        device=device)
                     for k, x in dict(s=s, a=a, logp=logp, adv=adv, ret=ret).items()}
             # TRY NOT TO MODIFY: what T_m looked like, for metrics.csv (how a run fails)
-            with torch.inference_mode():
-                mu_abs = agent.actor(data["s"]).abs().mean().item()
             diagnosis = dict(
-                clip_frac=float((np.abs(a) > 1).mean()), mu_abs=mu_abs,
+                clip_frac=float((np.abs(a) > 1).mean()), mu_abs=mu_old.abs().mean().item(),
                 std=agent.std().mean().item(),
                 r_e_scale=float(r_e_norm.scale) if cfg.norm_r_e else 1.0,
                 r_i_scale=float(r_i_norm.scale) if rnd_on else float("nan"),
@@ -896,13 +899,14 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
             for epoch in range(cfg.epochs):
                 kls = []
                 for mb in torch.as_tensor(rng.permutation(T * N)).split(cfg.batch_size):
-                    mu, std = agent.gaussian(data["s"][mb])
+                    s_mb = data["s"][mb]
+                    mu, std = agent.gaussian(s_mb)
                     logp_new = agent.log_prob(data["a"][mb], mu, std)
                     adv_mb = data["adv"][mb]
                     if cfg.adv_norm:
                         adv_mb = (adv_mb - adv_mb.mean()) / (adv_mb.std() + 1e-8)
                     policy_loss = ppo_loss(logp_new, data["logp"][mb], adv_mb, cfg.clip_eps)
-                    value_loss = 0.5 * (agent.value(data["s"][mb]) - data["ret"][mb]).pow(2).mean()
+                    value_loss = 0.5 * (agent.value(s_mb) - data["ret"][mb]).pow(2).mean()
                     entropy = agent.entropy(std)
                     loss = (policy_loss + cfg.vf_coef * value_loss - cfg.ent_coef * entropy
                             + cfg.bound_coef * bounds_loss(mu))
@@ -910,7 +914,7 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
                         check_finite(name, x.item(), global_step)   # before any step
                     opt.zero_grad()
                     loss.backward()
-                    nn.utils.clip_grad_norm_(agent.parameters(), cfg.max_grad_norm)
+                    nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
                     opt.step()
                     with torch.inference_mode():   # http://joschu.net/blog/kl-approx.html
                         log_ratio = logp_new.detach() - data["logp"][mb]

@@ -548,9 +548,10 @@ def test_policy_samples_are_stored_unclipped_with_normal_s_log_prob():
     agent, s = agv.ActorCritic(hidden=16), torch.randn(500, agv.OBS_DIM)
     with torch.no_grad():
         agent.log_std.copy_(torch.tensor([1.0, -0.5]))   # wide noise: many samples fall
-        a, logp, _ = agent.act(s)                        # outside [-1, 1]
+        a = agent.act(s)                                 # outside [-1, 1]
         normal = torch.distributions.Normal(agent.actor(s), agent.log_std.exp())
         mu, std = agent.gaussian(s)
+        logp = agent.log_prob(a, mu, std)
     assert (a.abs() > 1).any()
     assert torch.equal(logp, normal.log_prob(a).sum(-1))   # the formulas written out are
     assert torch.equal(agent.entropy(std), normal.entropy().sum(-1).mean())   # torch's
