@@ -637,6 +637,32 @@ def test_std_max_caps_the_policy_noise_and_the_entropy_bonus_cannot_pass_it():
     np.testing.assert_allclose(capped.log_std.grad, [1.0, 0.0])  # nothing pushes past the cap
 
 
+def test_the_bounds_loss_brings_the_policy_mean_back_into_the_action_box_under_noise(
+        tmp_path, monkeypatch):
+    # The failure mode behind bound_coef: before any reward, advantages are noise, and a mean
+    # that noise has walked out of [-1, 1] drives the same clipped force whatever is sampled,
+    # so the policy gradient cannot bring it back. Start it at |mu| = 2.5 and train on pure
+    # noise advantages (a high learning rate makes 20 iterations enough).
+    monkeypatch.setattr(agv, "gae", lambda r, v, *rest: (lambda adv: (adv, v + adv))(
+        np.random.default_rng(0).normal(0, 1e-3, r.shape)))
+    make = agv.make_networks
+
+    def mean_outside(cfg, device="cpu"):
+        agent, rnd = make(cfg, device)
+        with torch.no_grad():
+            agent.actor.linears[-1].bias.copy_(torch.tensor([2.5, -2.5]))
+        return agent, rnd
+    monkeypatch.setattr(agv, "make_networks", mean_outside)
+    late = {}
+    for bound_coef in (agv.Config.bound_coef, 0.0):
+        cfg = tiny_config(tmp_path / str(bound_coef), algo="ppo", lr=0.01, bound_coef=bound_coef,
+                          batch_size=64, total_timesteps=64 + 20 * 128)
+        rows = agv.read_metrics(os.path.join(agv.train(cfg, quiet=True), "metrics.csv"))
+        late[bound_coef] = [r["mu_abs"] for r in rows[-10:]]
+    assert agv.Config.bound_coef > 0 and max(late[agv.Config.bound_coef]) < 1.5
+    assert min(late[0.0]) > 2.0   # without it, the mean stays out
+
+
 @pytest.mark.parametrize("adv_norm", [False, True])
 def test_advantages_reach_eq6_raw_or_normalised_per_minibatch(adv_norm, tmp_path, monkeypatch):
     seen, made = [], []
@@ -653,6 +679,20 @@ def test_advantages_reach_eq6_raw_or_normalised_per_minibatch(adv_norm, tmp_path
     else:   # each epoch passes every advantage of GAE once, as it is
         epoch = torch.cat(seen[:per_epoch]).sort().values
         np.testing.assert_allclose(epoch, np.sort(made[0][0].ravel()), rtol=1e-6)
+
+
+def test_a_late_goal_reward_is_blown_up_by_line_14_s_normaliser_so_r_e_stays_raw(tmp_path):
+    # The failure mode behind norm_r_e = False: 200 iterations of nothing but the step penalty,
+    # then the first touch. Divided by the running std of a discounted return that has hardly
+    # varied, the +5 arrives 87 times larger than it is, 10,000 times the step penalty.
+    norm = agv.RewardNormaliser(16, gamma=0.99)
+    penalty = np.full((64, 16), -1 / 2000)
+    for _ in range(200):
+        norm(penalty)
+    late = penalty.copy()
+    late[-1, 0] = agv.R_GOAL
+    assert norm(late)[-1, 0] > 80 * agv.R_GOAL
+    assert not agv.Config.norm_r_e   # so by default line 15 gets r_e as Eq. (2) gives it (next)
 
 
 def test_r_e_reaches_line_15_raw_unless_norm_r_e(tmp_path):
