@@ -836,8 +836,8 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
                 for i in np.flatnonzero(info["_episode"]):   # TRY NOT TO MODIFY: episode stats
                     episodes.append((float(info["episode"]["r"][i]), int(info["episode"]["l"][i]),
                                      bool(terminated[t, i])))
-            # log pi(a_t|s_t) and V(s_t) of the policy that acted, for all of T_m in one pass: the
-            # same numbers as T passes of N states each, at a fraction of the cost
+            # log pi(a_t|s_t) and V(s_t) under the policy that acted (it has not changed since),
+            # for all of T_m in one pass: a fraction of the cost of one pass per decision
             with torch.inference_mode():
                 s_all = torch.as_tensor(s.reshape(T * N, OBS_DIM), device=device)
                 mu_old, std_old = agent.gaussian(s_all)
