@@ -102,9 +102,9 @@ class Config:
     bound_coef: float = _setting(0.5, "weight of a penalty on the policy's mean beyond [-1, 1], "
                                  "where the env clips: beyond it, exploring noise changes "
                                  "nothing")
-    std_max: float = _setting(0.0, "largest std of the policy's Gaussian (0: no cap). Beyond "
-                              "the action box's width, more noise is clipped away rather than "
-                              "explored, yet the entropy bonus still pays for it")
+    std_max: float = _setting(-1.0, "largest std of the policy's Gaussian; 0: no cap; -1: each "
+                              "algorithm's own, from the sweep: 1 for rnd_ppo, no cap for ppo "
+                              "(STD_MAX; README: the sweep)")
     hidden: int = _setting(128, "units per hidden layer of policy and critic (ML-Agents: 128)")
     layers: int = _setting(2, "hidden layers of policy and critic (ML-Agents: 2)")
     rnd_hidden: int = _setting(64, "units per hidden layer of f and f_hat")
@@ -697,10 +697,22 @@ def ppo_loss(logp, logp_old, adv, clip_eps):
 # Algorithm 1 -- RND-PPO (and the PPO baseline: the same loop with beta = 0, no predictor)
 # =============================================================================================
 
+# The cap on the policy's std that each algorithm does best with (the second sweep round). The
+# env clips forces to [-1, 1], so noise wider than the box is mostly clipped away, yet the
+# entropy bonus keeps paying for it: RND-PPO, which explores by its curiosity, ends up driving
+# on noise. PPO has nothing but that noise to explore with, and does better without a cap.
+STD_MAX = {"rnd_ppo": 1.0, "ppo": 0.0}
+
+
+def std_cap(cfg):
+    """cfg.std_max, or where it is -1, the algorithm's own (STD_MAX); 0 means no cap."""
+    return STD_MAX[cfg.algo] if cfg.std_max == -1 else cfg.std_max
+
+
 def make_networks(cfg, device="cpu"):
     """The actor-critic (theta) and RND's f (phi) and f_hat (phi_hat), seeded by cfg.seed."""
     torch.manual_seed(cfg.seed)
-    return (ActorCritic(cfg.hidden, cfg.layers, cfg.std_max).to(device),
+    return (ActorCritic(cfg.hidden, cfg.layers, std_cap(cfg)).to(device),
             RND(cfg.rnd_hidden, cfg.rnd_k).to(device))
 
 
@@ -728,9 +740,12 @@ def validate(cfg, scene=None):
         if getattr(cfg, name) < 1:
             problems.append(f"{name} must be at least 1, got {getattr(cfg, name)}")
     for name in ("seed", "n_pre", "warmup_steps", "alpha", "beta", "lr", "rnd_lr", "ent_coef",
-                 "vf_coef", "max_grad_norm", "clip_eps", "bound_coef", "std_max"):
+                 "vf_coef", "max_grad_norm", "clip_eps", "bound_coef"):
         if not getattr(cfg, name) >= 0:
             problems.append(f"{name} must be >= 0, got {getattr(cfg, name)}")
+    if not (cfg.std_max >= 0 or cfg.std_max == -1):
+        problems.append(f"std_max must be >= 0 (0: no cap) or -1 (the algorithm's own), got "
+                        f"{cfg.std_max}")
     for name in ("gamma", "gae_lambda"):
         if not 0 <= getattr(cfg, name) <= 1:
             problems.append(f"{name} must lie in [0, 1], got {getattr(cfg, name)}")

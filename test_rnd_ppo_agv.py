@@ -663,6 +663,18 @@ def test_the_bounds_loss_brings_the_policy_mean_back_into_the_action_box_under_n
     assert min(late[0.0]) > 2.0   # without it, the mean stays out
 
 
+def test_each_algorithm_gets_its_own_std_cap_unless_one_is_given():
+    # the sweep's choice (README): RND-PPO drives best with std <= 1, PPO explores best uncapped
+    for algo, cap in (("rnd_ppo", 1.0), ("ppo", math.inf)):
+        agent, _ = agv.make_networks(agv.Config(algo=algo))
+        assert agent.log_std_max == (math.log(cap) if cap < math.inf else cap)
+        for given, log_cap in ((0.0, math.inf), (2.0, math.log(2.0))):
+            agent, _ = agv.make_networks(agv.Config(algo=algo, std_max=given))
+            assert agent.log_std_max == log_cap
+    with pytest.raises(ValueError, match="std_max must be >= 0"):
+        agv.validate(agv.Config(std_max=-0.5))
+
+
 @pytest.mark.parametrize("adv_norm", [False, True])
 def test_advantages_reach_eq6_raw_or_normalised_per_minibatch(adv_norm, tmp_path, monkeypatch):
     seen, made = [], []
