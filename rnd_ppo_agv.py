@@ -598,7 +598,8 @@ class ActorCritic(nn.Module):
     """pi_theta(a|s): a Gaussian over the 2 forces with a state-independent log-std; V(s).
 
     The env receives the sample clipped to [-1, 1]; PPO stores the unclipped sample and its
-    log-prob, so Eq. (5)'s ratio compares probabilities of the same action.
+    log-prob, so Eq. (5)'s ratio compares probabilities of the same action. `std_max` > 0 caps
+    the std (STD_MAX says why RND-PPO gets a cap and PPO none).
     """
 
     def __init__(self, hidden=128, layers=2, std_max=0.0):
