@@ -1874,9 +1874,11 @@ def explain_line(line, **v):
     """The lines --explain prints for one pseudocode line, from the values train() shows."""
     if line == "1-3":
         size = lambda net: f"{sum(p.numel() for p in net.parameters()):,} parameters"
-        return [f"theta: actor {size(v['agent'].actor)} and a log-std per force, critic "
-                f"{size(v['agent'].critic)}", f"phi (f, fixed) and phi_hat (f_hat, trained): "
-                f"{size(v['rnd'].f)} each"]
+        cap = v["agent"].log_std_max
+        return [f"theta: actor {size(v['agent'].actor)} and a log-std per force (std " +
+                (f"capped at {math.exp(cap):g})," if cap < math.inf else "not capped),"),
+                f"       critic {size(v['agent'].critic)}",
+                f"phi (f, fixed) and phi_hat (f_hat, trained): {size(v['rnd'].f)} each"]
     if line == "warm-up":
         std = np.sqrt(v["obs_rms"].var)
         return [f"{v['steps']:,} random decisions set the observation normaliser:",
