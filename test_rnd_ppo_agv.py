@@ -1169,6 +1169,12 @@ def test_results_table_counts_failed_seeds_in_the_median_and_runs_that_fell_back
     assert "| 3/5 | 0.40M (0.20-0.40M) |" in line and "| 1 |" in line   # median of 0.2, 0.3,
     row["solved"] = [(0.2e6, 1), None, None, (0.3e6, 1), None]          # 0.4, inf, inf
     assert "| 2/5 | - (0.20-0.30M) |" in agv.results_markdown([row])
+    # the paper column: its one run's step, "not within 1M" where its run never got there,
+    # "not in the paper" for our own scene
+    for scene, paper, says in (("complex_static", 0.2e6, "| 0.20M |"),
+                               ("complex_dynamic", None, "| not within 1M |"),
+                               ("warehouse_maze", None, "| not in the paper |")):
+        assert says in agv.results_markdown([{**row, "scene": scene, "paper": paper}])
 
 
 @slow
