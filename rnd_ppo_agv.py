@@ -1621,6 +1621,7 @@ PAPER_STEPS = {"simple_static": {"rnd_ppo": 0.18e6, "ppo": 0.39e6},
                "complex_static": {"rnd_ppo": 0.20e6, "ppo": 0.34e6},
                "complex_dynamic": {"rnd_ppo": 0.24e6, "ppo": None}}
 STUDY_STEPS = 1_000_000   # the paper's budget per run
+STUDY_SEEDS = 5           # the README's study: seeds 1-5
 
 
 def study_tag(cfg):
@@ -1630,6 +1631,12 @@ def study_tag(cfg):
     return "".join(f"__{f.name}{getattr(cfg, f.name)}" for f in dataclasses.fields(Config)
                    if f.name not in ("scene", "algo", "seed", "out")
                    and getattr(cfg, f.name) != getattr(reference, f.name))
+
+
+def figure_tag(cfg, seeds):
+    """study_tag, and '__<k>seeds' for another number of seeds than the README's: a study of
+    10 seeds reuses the runs of seeds 1-5, but draws its own figures, leaving the README's."""
+    return study_tag(cfg) + ("" if seeds == STUDY_SEEDS else f"__{seeds}seeds")
 
 
 def study_runs(cfg, scene, seeds):
@@ -1723,7 +1730,7 @@ def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
     os.makedirs(fig_dir, exist_ok=True)
     table = []
     for scene, by_algo in runs.items():
-        name, random = scene + study_tag(cfg), random_success(scene)
+        name, random = scene + figure_tag(cfg, seeds), random_success(scene)
         metrics = {algo: [read_metrics(os.path.join(run_dir(c), "metrics.csv")) for c in cs]
                    for algo, cs in by_algo.items()}
         plot_study_curves(metrics, os.path.join(fig_dir, f"{name}_curves.png"),
@@ -1995,7 +2002,7 @@ def build_parser():
                          help="with --eval: save a top view of the trajectories next to model.pt")
     options.add_argument("--gif", action="store_true", help="with --eval: save episode.gif next "
                          "to model.pt, the AGV driving and sensing (--episodes of them)")
-    options.add_argument("--seeds", type=int, default=5,
+    options.add_argument("--seeds", type=int, default=STUDY_SEEDS,
                          help="seeds per algorithm for --compare (default: 5)")
     options.add_argument("--jobs", type=int, default=2, help="runs trained at a time by "
                          "--compare (default: 2, the fastest on 2 cores)")
@@ -2034,9 +2041,9 @@ def study(given, seeds, jobs):
     for scene in scenes:
         validate(dataclasses.replace(cfg, scene=scene))
     table = results_markdown(compare(cfg, scenes, seeds, jobs))
-    tag = study_tag(cfg)
+    tag = figure_tag(cfg, seeds) + ("" if scenes == list(SCENES) else "__" + "__".join(scenes))
     write_atomic(os.path.join("figures", f"results{tag}.md"), lambda f: f.write(table.encode()))
-    if not tag and seeds == 5 and len(scenes) == len(SCENES):
+    if not tag:
         write_readme_results(table)   # the README shows the study of its own settings only
     print(table)
 

@@ -1189,7 +1189,10 @@ def test_compare_trains_both_algorithms_then_reuses_them(tmp_path, monkeypatch, 
     runs = [tmp_path / "runs" / f"simple_static__{a}__s1{tag}" for a in agv.ALGOS]
     stamps = [(r / "model.pt").stat().st_mtime_ns for r in runs]
     assert all((r / "eval.json").exists() for r in runs)   # evaluated once, in the pool
-    assert (tmp_path / "figures" / f"simple_static{tag}_curves.png").exists()
+    # a study of another number of seeds draws its own figures, beside the README's
+    assert agv.figure_tag(cfg, 1) == tag + "__1seeds" and agv.figure_tag(cfg, 5) == tag
+    assert (tmp_path / "figures" / f"simple_static{tag}__1seeds_curves.png").exists()
+    assert not (tmp_path / "figures" / f"simple_static{tag}_curves.png").exists()
     rows = agv.compare(cfg, ["simple_static"], seeds=1, jobs=2)
     assert "0 runs trained, 2 reused" in capsys.readouterr().out
     assert [(r / "model.pt").stat().st_mtime_ns for r in runs] == stamps
@@ -1201,6 +1204,17 @@ def test_compare_trains_both_algorithms_then_reuses_them(tmp_path, monkeypatch, 
     agv.write_readme_results(table, str(readme))
     text = readme.read_text()
     assert "old" not in text and table in text and text.startswith("intro") and "rest" in text
+
+
+@slow
+def test_a_study_of_one_scene_keeps_its_table_apart_and_leaves_the_readme(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "README.md").write_text("<!-- results:start -->\nold\n<!-- results:end -->\n")
+    given = {**TINY, "total_timesteps": 64 + 128, "scene": "simple_static"}
+    agv.study(given, seeds=1, jobs=2)
+    tag = agv.study_tag(agv.Config(**given)) + "__1seeds__simple_static"
+    assert (tmp_path / "figures" / f"results{tag}.md").read_text().startswith("| scene |")
+    assert "old" in (tmp_path / "README.md").read_text()
 
 
 @slow
