@@ -103,10 +103,11 @@ def test_the_maze_is_a_long_way_round_that_a_random_policy_never_finishes():
     # The shortest way (over the flood fill's 10 cm cells, in steps of one cell along x or z)
     # is over twice the straight distance: grow the reachable set from the start, one cell
     # per step, until it touches the target.
-    reachable, (x, z) = agv.reachable_cells(scene)
+    res = 0.1
+    reachable, (x, z) = agv.reachable_cells(scene, res)
     touch = np.hypot(x - scene.targets[0][0], z - scene.targets[0][1]) <= 1.0
     reach = np.zeros_like(reachable)
-    reach[tuple(((np.array(scene.start) + 10) / 0.1).astype(int))] = True
+    reach[tuple(((np.array(scene.start) + scene.side / 2) / res).astype(int))] = True
     cells = 0
     while not (reach & touch).any():
         grown = reach.copy()
@@ -115,7 +116,7 @@ def test_the_maze_is_a_long_way_round_that_a_random_policy_never_finishes():
         grown[:, 1:] |= reach[:, :-1]
         grown[:, :-1] |= reach[:, 1:]
         reach, cells = grown & reachable, cells + 1
-    assert cells * 0.1 > 2 * math.dist(scene.start, scene.targets[0])
+    assert cells * res > 2 * math.dist(scene.start, scene.targets[0])
     # and the reward is as sparse as can be: 100 episodes of the untrained policy's noise
     assert agv.random_success(scene, episodes=100) == 0.0
 
@@ -693,7 +694,7 @@ def test_advantages_reach_eq6_raw_or_normalised_per_minibatch(adv_norm, tmp_path
         np.testing.assert_allclose(epoch, np.sort(made[0][0].ravel()), rtol=1e-6)
 
 
-def test_a_late_goal_reward_is_blown_up_by_line_14_s_normaliser_so_r_e_stays_raw(tmp_path):
+def test_a_late_goal_reward_is_blown_up_by_line_14_s_normaliser_so_r_e_stays_raw():
     # The failure mode behind norm_r_e = False: 200 iterations of nothing but the step penalty,
     # then the first touch. Divided by the running std of a discounted return that has hardly
     # varied, the +5 arrives 87 times larger than it is, 10,000 times the step penalty.
