@@ -1721,9 +1721,9 @@ def random_success(scene, episodes=100, seed=0):
 
 def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
     """--compare: trains PPO and RND-PPO on seeds 1..seeds of each scene (reusing finished
-    runs, resuming partial ones), draws figures/<scene>_curves.png and, for the complex scenes
-    and the maze, the trajectory and novelty figures, and returns the rows of the results
-    table."""
+    runs, resuming partial ones), draws figures/<scene>_curves.png and, for every scene but the
+    simple ones (the complex ones, the maze, a user's), the trajectory and novelty figures, and
+    returns the rows of the results table."""
     runs = {scene: study_runs(cfg, scene, seeds) for scene in scenes}
     todo = [c for r in runs.values() for cs in r.values() for c in cs if run_status(c) != "done"]
     run_all(todo, jobs)
@@ -2003,7 +2003,7 @@ def build_parser():
     options.add_argument("--gif", action="store_true", help="with --eval: save episode.gif next "
                          "to model.pt, the AGV driving and sensing (--episodes of them)")
     options.add_argument("--seeds", type=int, default=STUDY_SEEDS,
-                         help="seeds per algorithm for --compare (default: 5)")
+                         help=f"seeds per algorithm for --compare (default: {STUDY_SEEDS})")
     options.add_argument("--jobs", type=int, default=2, help="runs trained at a time by "
                          "--compare (default: 2, the fastest on 2 cores)")
     group = parser.add_argument_group("what to do (one of these; default: train)")
