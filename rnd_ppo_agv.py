@@ -652,9 +652,10 @@ class RND(nn.Module):
         self.f_hat = MLP([OBS_DIM, hidden, hidden, k], act=nn.LeakyReLU, out_gain=math.sqrt(2))
         self.f.requires_grad_(False)  # phi stays as initialised, throughout training
 
-    def r_i(self, s):
-        """Eq. (3), one value per state."""
-        return (self.f_hat(s) - self.f(s)).pow(2).sum(-1)
+    def r_i(self, s, f_s=None):
+        """Eq. (3), one value per state. f_s: f(s), if it is already known (phi never changes,
+        so training computes it once per iteration, not once per predictor step)."""
+        return (self.f_hat(s) - (self.f(s) if f_s is None else f_s)).pow(2).sum(-1)
 
 
 def gae(r, v, v_next, terminated, done, gamma, lam):
@@ -852,6 +853,7 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
                 for i in np.flatnonzero(info["_episode"]):   # TRY NOT TO MODIFY: episode stats
                     episodes.append((float(info["episode"]["r"][i]), int(info["episode"]["l"][i]),
                                      bool(terminated[t, i])))
+                lap("bookkeeping")
             # log pi(a_t|s_t) and V(s_t) under the policy that acted (it has not changed since),
             # for all of T_m in one pass: a fraction of the cost of one pass per decision
             with torch.inference_mode():
@@ -874,11 +876,12 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
             rnd_loss, r_i = float("nan"), np.zeros((T, N))
             if rnd_on:
                 s_next_norm = s_norm(s_next.reshape(T * N, OBS_DIM))
-                with torch.inference_mode():
-                    r_i = rnd.r_i(s_next_norm).reshape(T, N).cpu().numpy()
+                with torch.no_grad():
+                    f_s = rnd.f(s_next_norm)   # the fixed target's outputs, for all of T_m
+                    r_i = rnd.r_i(s_next_norm, f_s).reshape(T, N).cpu().numpy()
                 for _ in range(cfg.n_pre):
                     mb = torch.as_tensor(rng.choice(T * N, cfg.batch_size, replace=False))
-                    loss = rnd.r_i(s_next_norm[mb]).mean()
+                    loss = rnd.r_i(s_next_norm[mb], f_s[mb]).mean()
                     rnd_loss = check_finite("RND loss", loss.item(), global_step)
                     rnd_opt.zero_grad()
                     loss.backward()
@@ -932,9 +935,12 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
                     loss.backward()
                     nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
                     opt.step()
-                    with torch.inference_mode():   # http://joschu.net/blog/kl-approx.html
-                        log_ratio = logp_new.detach() - data["logp"][mb]
-                        kls.append(((log_ratio.exp() - 1) - log_ratio).mean().item())
+                    # the step's approximate KL (http://joschu.net/blog/kl-approx.html):
+                    # metrics.csv reports the last epoch's, --explain every epoch's
+                    if explain or epoch == cfg.epochs - 1:
+                        with torch.inference_mode():
+                            log_ratio = logp_new.detach() - data["logp"][mb]
+                            kls.append(((log_ratio.exp() - 1) - log_ratio).mean().item())
                 show("17-20", epoch=epoch + 1, epochs=cfg.epochs, minibatches=len(kls),
                      policy_loss=policy_loss, value_loss=value_loss, entropy=entropy, kls=kls)
             lap("PPO update (lines 15-20)")
