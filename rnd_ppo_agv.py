@@ -109,6 +109,8 @@ class Config:
     layers: int = _setting(2, "hidden layers of policy and critic (ML-Agents: 2)")
     rnd_hidden: int = _setting(64, "units per hidden layer of f and f_hat")
     rnd_k: int = _setting(64, "k, output size of f and f_hat (Eq. (3) compares R^k vectors)")
+    rnd_input: str = _setting("all", "what f and f_hat see: all (the observation, the paper's) "
+                              "or position (the AGV's and the target's x, z: RND_INPUTS)")
     warmup_steps: int = _setting(2048, "random-policy decisions that warm up the observation "
                                  "normaliser before iteration 1 (counted as steps)")
     torch_threads: int = _setting(1, "torch CPU threads; small MLPs run fastest on 1")
@@ -641,21 +643,36 @@ class ActorCritic(nn.Module):
         return mu + std * torch.randn_like(mu)
 
 
+# The observation columns RND's networks see (Config.rnd_input). "all" is the paper's: the whole
+# normalised observation, 68 of whose 76 numbers are rays, and rays in one aisle look like rays
+# in the next. "position" is the AGV's and the target's x, z (columns 0, 2, 3, 5): novel then
+# means a place not yet been to, with this target.
+RND_INPUTS = {"all": list(range(OBS_DIM)), "position": [0, 2, 3, 5]}
+
+
 class RND(nn.Module):
     """Random Network Distillation: a fixed random target f(s; phi) and a predictor
-    f_hat(s; phi_hat), both R^76 -> R^k. Eq. (3): r_i = ||f_hat(s) - f(s)||^2 is large on states
-    unlike those f_hat was trained on, i.e. on novel states."""
+    f_hat(s; phi_hat), both R^76 -> R^k (or from the columns `inputs` names, RND_INPUTS).
+    Eq. (3): r_i = ||f_hat(s) - f(s)||^2 is large on states unlike those f_hat was trained on,
+    i.e. on novel states."""
 
-    def __init__(self, hidden=64, k=64):
+    def __init__(self, hidden=64, k=64, inputs="all"):
         super().__init__()
-        self.f = MLP([OBS_DIM, hidden, hidden, k], act=nn.LeakyReLU, out_gain=math.sqrt(2))
-        self.f_hat = MLP([OBS_DIM, hidden, hidden, k], act=nn.LeakyReLU, out_gain=math.sqrt(2))
+        self.cols = None if inputs == "all" else RND_INPUTS[inputs]
+        sizes = [len(RND_INPUTS[inputs]), hidden, hidden, k]
+        self.f = MLP(sizes, act=nn.LeakyReLU, out_gain=math.sqrt(2))
+        self.f_hat = MLP(sizes, act=nn.LeakyReLU, out_gain=math.sqrt(2))
         self.f.requires_grad_(False)  # phi stays as initialised, throughout training
 
+    def seen(self, s):
+        """The part of the observations s that f and f_hat see."""
+        return s if self.cols is None else s[..., self.cols]
+
     def r_i(self, s, f_s=None):
-        """Eq. (3), one value per state. f_s: f(s), if it is already known (phi never changes,
-        so training computes it once per iteration, not once per predictor step)."""
-        return (self.f_hat(s) - (self.f(s) if f_s is None else f_s)).pow(2).sum(-1)
+        """Eq. (3), one value per state. f_s: f of what RND sees of s, if it is already known
+        (phi never changes, so training computes it once per iteration, not per predictor step)."""
+        x = self.seen(s)
+        return (self.f_hat(x) - (self.f(x) if f_s is None else f_s)).pow(2).sum(-1)
 
 
 def gae(r, v, v_next, terminated, done, gamma, lam):
@@ -715,7 +732,7 @@ def make_networks(cfg, device="cpu"):
     """The actor-critic (theta) and RND's f (phi) and f_hat (phi_hat), seeded by cfg.seed."""
     torch.manual_seed(cfg.seed)
     return (ActorCritic(cfg.hidden, cfg.layers, std_cap(cfg)).to(device),
-            RND(cfg.rnd_hidden, cfg.rnd_k).to(device))
+            RND(cfg.rnd_hidden, cfg.rnd_k, cfg.rnd_input).to(device))
 
 
 def validate(cfg, scene=None):
@@ -733,6 +750,8 @@ def validate(cfg, scene=None):
         problems.append(f"unknown scene {cfg.scene!r}; valid scenes: {', '.join(SCENES)}")
     if cfg.algo not in ("rnd_ppo", "ppo"):
         problems.append(f"unknown algo {cfg.algo!r}; valid: rnd_ppo, ppo")
+    if cfg.rnd_input not in RND_INPUTS:
+        problems.append(f"unknown rnd_input {cfg.rnd_input!r}; valid: {', '.join(RND_INPUTS)}")
     if cfg.device not in ("auto", "cpu", "cuda"):
         problems.append(f"unknown device {cfg.device!r}; valid: auto, cpu, cuda")
     elif cfg.device == "cuda" and not torch.cuda.is_available():
@@ -877,7 +896,7 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
             if rnd_on:
                 s_next_norm = s_norm(s_next.reshape(T * N, OBS_DIM))
                 with torch.no_grad():
-                    f_s = rnd.f(s_next_norm)   # the fixed target's outputs, for all of T_m
+                    f_s = rnd.f(rnd.seen(s_next_norm))   # the fixed target's, for all of T_m
                     r_i = rnd.r_i(s_next_norm, f_s).reshape(T, N).cpu().numpy()
                 for _ in range(cfg.n_pre):
                     mb = torch.as_tensor(rng.choice(T * N, cfg.batch_size, replace=False))
