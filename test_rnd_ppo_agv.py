@@ -519,6 +519,22 @@ def test_rnd_reward_falls_on_a_repeated_observation_and_stays_high_on_unseen_one
     assert all(torch.equal(a, b) for a, b in zip(f_before, rnd.f.parameters()))
 
 
+def test_rnd_on_position_sees_only_where_the_agv_and_its_target_are():
+    torch.manual_seed(0)
+    rnd, whole = agv.RND(inputs="position"), agv.RND()
+    s = torch.randn(8, agv.OBS_DIM)
+    rays_changed, moved, target_moved = s.clone(), s.clone(), s.clone()
+    rays_changed[:, [1, 4]] += 1.0                # the constant heights
+    rays_changed[:, 6:] += 1.0                    # velocity and every ray feature
+    moved[:, 0] += 1.0                            # the AGV's x
+    target_moved[:, 5] += 1.0                     # the target's z
+    assert torch.equal(rnd.r_i(s), rnd.r_i(rays_changed))
+    assert not torch.equal(rnd.r_i(s), rnd.r_i(moved))
+    assert not torch.equal(rnd.r_i(s), rnd.r_i(target_moved))
+    assert not torch.equal(whole.r_i(s), whole.r_i(rays_changed))   # the paper's sees them all
+    assert rnd.f.linears[0].in_features == 4 and whole.f.linears[0].in_features == agv.OBS_DIM
+
+
 def test_normaliser_matches_numpy():
     rng = np.random.default_rng(0)
     batches = [rng.normal(3.0, 2.0, size=(n, 5)) for n in (10, 1, 37, 200)]
@@ -861,6 +877,7 @@ def test_ctrl_c_saves_everything_and_exits_130_saying_how_to_continue(tmp_path):
     (["--batch-size", "4096", "--num-envs", "4", "--num-steps", "64"], "larger than the rollout"),
     (["--gamma", "1.5"], "gamma must lie in [0, 1]"),
     (["--device", "tpu"], "valid: auto, cpu, cuda"),
+    (["--rnd-input", "rays"], "valid: all, position"),
     (["--seed", "-1"], "seed must be >= 0"),
     (["--total-timesteps", "1000"], "leaves no training after the 2,048 warm-up steps"),
 ])
