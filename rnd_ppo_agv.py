@@ -105,6 +105,9 @@ class Config:
     std_max: float = _setting(-1.0, "largest std of the policy's Gaussian; 0: no cap; -1: each "
                               "algorithm's own, from the sweep: 1 for rnd_ppo, no cap for ppo "
                               "(STD_MAX; README: the sweep)")
+    r_i_window: int = _setting(0, "line 13 over how many discounted returns: 0, all of the run "
+                               "(the RND paper's), so r_i_hat fades as novelty does; N > 0, "
+                               "about the last N, so the scale follows r_i down")
     hidden: int = _setting(128, "units per hidden layer of policy and critic (ML-Agents: 128)")
     layers: int = _setting(2, "hidden layers of policy and critic (ML-Agents: 2)")
     rnd_hidden: int = _setting(64, "units per hidden layer of f and f_hat")
@@ -510,10 +513,13 @@ OBS_CLIP = 5.0   # normalised observations are clipped to [-5, 5], as in the RND
 
 
 class RunningMeanStd:
-    """Running mean and variance of a stream of arrays (Chan et al.'s parallel update)."""
+    """Running mean and variance of a stream of arrays (Chan et al.'s parallel update). With a
+    finite `window` the count stops growing there, so each update weighs as much as a 1/window
+    share of the past: the statistics follow about the last `window` values."""
 
-    def __init__(self, shape=()):
+    def __init__(self, shape=(), window=math.inf):
         self.mean, self.var, self.count, self._std = np.zeros(shape), np.ones(shape), 1e-4, None
+        self.window = window
 
     def update(self, x):
         x = np.asarray(x, dtype=np.float64).reshape(-1, *self.mean.shape)
@@ -521,7 +527,7 @@ class RunningMeanStd:
         delta, total = mean - self.mean, self.count + n
         self.mean = self.mean + delta * n / total
         self.var = (self.var * self.count + var * n + delta ** 2 * self.count * n / total) / total
-        self.count, self._std = total, None
+        self.count, self._std = min(total, self.window), None
 
     def normalise(self, x, clip=OBS_CLIP):
         """(x - mean) / std, clipped to [-clip, clip]: the RND paper's observation normalisation."""
@@ -548,8 +554,8 @@ class RewardNormaliser:
     The sum runs on across episode ends (RND's non-episodic view); it only sets a scale.
     """
 
-    def __init__(self, num_envs, gamma):
-        self.ret, self.gamma, self.rms = np.zeros(num_envs), gamma, RunningMeanStd()
+    def __init__(self, num_envs, gamma, window=math.inf):
+        self.ret, self.gamma, self.rms = np.zeros(num_envs), gamma, RunningMeanStd(window=window)
 
     def __call__(self, rewards):
         """rewards (T, num_envs) in time order -> normalised rewards, same shape."""
@@ -761,7 +767,7 @@ def validate(cfg, scene=None):
         if getattr(cfg, name) < 1:
             problems.append(f"{name} must be at least 1, got {getattr(cfg, name)}")
     for name in ("seed", "n_pre", "warmup_steps", "alpha", "beta", "lr", "rnd_lr", "ent_coef",
-                 "vf_coef", "max_grad_norm", "clip_eps", "bound_coef"):
+                 "vf_coef", "max_grad_norm", "clip_eps", "bound_coef", "r_i_window"):
         if not getattr(cfg, name) >= 0:
             problems.append(f"{name} must be >= 0, got {getattr(cfg, name)}")
     if not (cfg.std_max >= 0 or cfg.std_max == -1):
@@ -818,7 +824,8 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
     opt = torch.optim.Adam(params, lr=cfg.lr, eps=1e-5, fused=True)
     rnd_opt = torch.optim.Adam(rnd.f_hat.parameters(), lr=cfg.rnd_lr, fused=True)
     obs_rms = RunningMeanStd(OBS_DIM)
-    r_e_norm, r_i_norm = RewardNormaliser(N, cfg.gamma), RewardNormaliser(N, cfg.gamma)
+    r_e_norm = RewardNormaliser(N, cfg.gamma)
+    r_i_norm = RewardNormaliser(N, cfg.gamma, cfg.r_i_window or math.inf)
     show = explain or (lambda line, **values: None)   # --explain prints them; else a no-op
     show("1-3", agent=agent, rnd=rnd)
 

@@ -549,6 +549,20 @@ def test_normaliser_matches_numpy():
     np.testing.assert_allclose(z.mean(0), 0.0, atol=1e-3)
 
 
+def test_a_windowed_normaliser_follows_a_fading_stream_and_the_whole_run_one_does_not():
+    """Novelty fades: r_i falls a hundredfold. Over the whole run the scale stays near the early
+    values, so r_i_hat fades with it; over a window the scale follows r_i down."""
+    rng = np.random.default_rng(2)
+    whole, windowed = agv.RunningMeanStd(), agv.RunningMeanStd(window=10 * 1024)
+    for level in [100.0] * 20 + [1.0] * 200:     # 20 iterations of 1024 loud, then quiet ones
+        x = rng.normal(0.0, level, 1024)
+        whole.update(x)
+        windowed.update(x)
+    assert np.sqrt(whole.var) > 25           # still about a third of the early spread
+    assert 0.8 < np.sqrt(windowed.var) < 1.25   # about the late spread
+    assert windowed.count == 10 * 1024
+
+
 def test_reward_normaliser_divides_by_the_std_of_discounted_returns():
     rng = np.random.default_rng(1)
     r = rng.normal(size=(50, 3))
