@@ -107,13 +107,15 @@ class Config:
                               "(STD_MAX; README: the sweep)")
     r_i_window: int = _setting(0, "line 13 over how many discounted returns: 0, all of the run "
                                "(the RND paper's), so r_i_hat fades as novelty does; N > 0, "
-                               "about the last N, so the scale follows r_i down")
+                               "about the last N, so the scale follows r_i down and solved runs "
+                               "go on wandering (README: the fourth sweep round)")
     hidden: int = _setting(128, "units per hidden layer of policy and critic (ML-Agents: 128)")
     layers: int = _setting(2, "hidden layers of policy and critic (ML-Agents: 2)")
     rnd_hidden: int = _setting(64, "units per hidden layer of f and f_hat")
     rnd_k: int = _setting(64, "k, output size of f and f_hat (Eq. (3) compares R^k vectors)")
     rnd_input: str = _setting("all", "what f and f_hat see: all (the observation, the paper's) "
-                              "or position (the AGV's and the target's x, z: RND_INPUTS)")
+                              "or position (the AGV's and the target's x, z: RND_INPUTS; README: "
+                              "the third sweep round)")
     warmup_steps: int = _setting(2048, "random-policy decisions that warm up the observation "
                                  "normaliser before iteration 1 (counted as steps)")
     torch_threads: int = _setting(1, "torch CPU threads; small MLPs run fastest on 1")
