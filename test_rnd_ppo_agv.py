@@ -647,6 +647,21 @@ def test_ppo_leaves_the_predictor_untouched_and_rnd_ppo_never_trains_f(tmp_path)
                        if n.startswith("f_hat."))
 
 
+def test_rnd_input_and_r_i_window_reach_the_networks_and_line_13(tmp_path):
+    """The two switches the sweeps tried act in train(): RND's first layer takes the 4 position
+    columns, and line 13's statistics stop counting at the window (the default counts all)."""
+    t_m = TINY["num_envs"] * TINY["num_steps"]
+    out = agv.train(tiny_config(tmp_path / "switched", rnd_input="position", r_i_window=t_m),
+                    quiet=True)
+    ckpt = torch.load(os.path.join(out, "model.pt"), weights_only=True)
+    assert ckpt["rnd"]["f.0.weight"].shape[1] == ckpt["rnd"]["f_hat.0.weight"].shape[1] == 4
+    assert ckpt["r_i_norm"]["rms"]["count"] == t_m
+    out = agv.train(tiny_config(tmp_path / "defaults"), quiet=True)
+    ckpt = torch.load(os.path.join(out, "model.pt"), weights_only=True)
+    assert ckpt["rnd"]["f.0.weight"].shape[1] == agv.OBS_DIM
+    assert ckpt["r_i_norm"]["rms"]["count"] > 2 * t_m      # every iteration's T_m counted
+
+
 def test_bounds_loss_is_zero_inside_the_action_box_and_pulls_the_mean_back():
     mu = torch.tensor([[0.5, -1.0], [1.5, -3.0]], requires_grad=True)
     loss = agv.bounds_loss(mu)
