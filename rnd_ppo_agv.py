@@ -109,6 +109,12 @@ class Config:
                                "(the RND paper's), so r_i_hat fades as novelty does; N > 0, "
                                "about the last N, so the scale follows r_i down and solved runs "
                                "go on wandering (README: the fourth sweep round)")
+    value_heads: int = _setting(1, "1: one critic V for r = alpha r_e_hat + beta r_i_hat (the "
+                                "paper's text); 2: a value head per reward (the RND paper's and "
+                                "ML-Agents' way), r_i's return going on past the episode's end, "
+                                "so that reaching the target does not cost the curiosity still "
+                                "to come (README: the fifth sweep round). PPO has one reward, so "
+                                "one head")
     hidden: int = _setting(128, "units per hidden layer of policy and critic (ML-Agents: 128)")
     layers: int = _setting(2, "hidden layers of policy and critic (ML-Agents: 2)")
     rnd_hidden: int = _setting(64, "units per hidden layer of f and f_hat")
@@ -605,22 +611,24 @@ class MLP(nn.Sequential):
 
 
 class ActorCritic(nn.Module):
-    """pi_theta(a|s): a Gaussian over the 2 forces with a state-independent log-std; V(s).
+    """pi_theta(a|s): a Gaussian over the 2 forces with a state-independent log-std; V(s), with
+    `heads` = 2 a value for each reward stream, V_e(s) and V_i(s), on one shared body.
 
     The env receives the sample clipped to [-1, 1]; PPO stores the unclipped sample and its
     log-prob, so Eq. (5)'s ratio compares probabilities of the same action. `std_max` > 0 caps
     the std (STD_MAX says why RND-PPO gets a cap and PPO none).
     """
 
-    def __init__(self, hidden=128, layers=2, std_max=0.0):
+    def __init__(self, hidden=128, layers=2, std_max=0.0, heads=1):
         super().__init__()
         self.actor = MLP([OBS_DIM] + [hidden] * layers + [2], out_gain=0.01)
-        self.critic = MLP([OBS_DIM] + [hidden] * layers + [1], out_gain=1.0)
+        self.critic = MLP([OBS_DIM] + [hidden] * layers + [heads], out_gain=1.0)
         self.log_std = nn.Parameter(torch.zeros(2))
         self.log_std_max = math.log(std_max) if std_max > 0 else math.inf
 
     def value(self, s):
-        return self.critic(s).squeeze(-1)
+        """V(s), one column per value head: (..., heads)."""
+        return self.critic(s)
 
     def gaussian(self, s):
         """pi_theta(.|s) as (mean, std), std expanded to the mean's shape as in
@@ -736,10 +744,15 @@ def std_cap(cfg):
     return STD_MAX[cfg.algo] if cfg.std_max == -1 else cfg.std_max
 
 
+def value_heads(cfg):
+    """cfg.value_heads for RND-PPO; 1 for PPO, which has no r_i."""
+    return cfg.value_heads if cfg.algo == "rnd_ppo" else 1
+
+
 def make_networks(cfg, device="cpu"):
     """The actor-critic (theta) and RND's f (phi) and f_hat (phi_hat), seeded by cfg.seed."""
     torch.manual_seed(cfg.seed)
-    return (ActorCritic(cfg.hidden, cfg.layers, std_cap(cfg)).to(device),
+    return (ActorCritic(cfg.hidden, cfg.layers, std_cap(cfg), value_heads(cfg)).to(device),
             RND(cfg.rnd_hidden, cfg.rnd_k, cfg.rnd_input).to(device))
 
 
@@ -758,6 +771,8 @@ def validate(cfg, scene=None):
         problems.append(f"unknown scene {cfg.scene!r}; valid scenes: {', '.join(SCENES)}")
     if cfg.algo not in ("rnd_ppo", "ppo"):
         problems.append(f"unknown algo {cfg.algo!r}; valid: rnd_ppo, ppo")
+    if cfg.value_heads not in (1, 2):
+        problems.append(f"value_heads must be 1 or 2, got {cfg.value_heads}")
     if cfg.rnd_input not in RND_INPUTS:
         problems.append(f"unknown rnd_input {cfg.rnd_input!r}; valid: {', '.join(RND_INPUTS)}")
     if cfg.device not in ("auto", "cpu", "cuda"):
@@ -815,7 +830,7 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
         cfg.device == "auto" and torch.cuda.is_available()) else "cpu")
     rnd_on = cfg.algo == "rnd_ppo"
     beta = cfg.beta if rnd_on else 0.0   # the PPO baseline: no intrinsic reward
-    T, N = cfg.num_steps, cfg.num_envs
+    T, N, H = cfg.num_steps, cfg.num_envs, value_heads(cfg)
     rng = np.random.default_rng(cfg.seed)
     arena = AGVArena(scene or cfg.scene, N, seed=cfg.seed)
     obs, _ = arena.reset()
@@ -863,7 +878,7 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
             s = np.zeros((T, N, OBS_DIM), np.float32)
             s_next = np.zeros((T, N, OBS_DIM), np.float32)   # the final obs where an episode ended
             a = np.zeros((T, N, 2), np.float32)
-            r_e, v_final = np.zeros((2, T, N))                # v_final: V(s_t+1) at a truncation
+            r_e, v_final = np.zeros((T, N)), np.zeros((T, N, H))   # v_final: V(final obs)
             terminated, done = np.zeros((T, N), bool), np.zeros((T, N), bool)
             lap("bookkeeping")
             for t in range(T):
@@ -874,10 +889,11 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
                 obs, r_e[t], terminated[t], truncated, info = arena.step(a[t])  # env clips a
                 lap("env")
                 s_next[t], done[t] = info["final_obs"], terminated[t] | truncated
-                if truncated.any():   # cut by MaxStep: bootstrap the future from V(final obs)
+                ends = done[t] if H == 2 else truncated   # where line 16 bootstraps V(final obs):
+                if ends.any():   # cut by MaxStep, and for r_i's head (non-episodic) at any end
                     with torch.inference_mode():
-                        v_cut = agent.value(s_norm(s_next[t, truncated]))
-                    v_final[t, truncated] = v_cut.cpu().numpy()
+                        v_cut = agent.value(s_norm(s_next[t, ends]))
+                    v_final[t, ends] = v_cut.cpu().numpy()
                 for i in np.flatnonzero(info["_episode"]):   # TRY NOT TO MODIFY: episode stats
                     episodes.append((float(info["episode"]["r"][i]), int(info["episode"]["l"][i]),
                                      bool(terminated[t, i])))
@@ -889,7 +905,7 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
                 mu_old, std_old = agent.gaussian(s_all)
                 logp = agent.log_prob(torch.as_tensor(a.reshape(T * N, 2), device=device),
                                       mu_old, std_old).cpu().numpy().reshape(T, N)
-                v = agent.value(s_all).cpu().numpy().reshape(T, N).astype(np.float64)
+                v = agent.value(s_all).cpu().numpy().reshape(T, N, H).astype(np.float64)
                 v_last = agent.value(s_norm(obs)).cpu().numpy()
             lap("policy forward")
             show("5", s=s, s_next=s_next, a=a, r_e=r_e, terminated=terminated, done=done)
@@ -926,9 +942,21 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
             # Line 15: total reward
             r = cfg.alpha * r_e_hat + beta * r_i_hat
             show("15", r=r, alpha=cfg.alpha, beta=beta)
-            # Line 16: advantages with the value (GAE; Eq. (4) is its lambda = 1 case)
-            v_next = np.where(done, v_final, np.concatenate([v[1:], v_last[None]]))
-            adv, ret = gae(r, v, v_next, terminated, done, cfg.gamma, cfg.gae_lambda)
+            # Line 16: advantages with the value (GAE; Eq. (4) is its lambda = 1 case). With two
+            # value heads line 15's sum is taken over the advantages of its two parts instead:
+            # r_e's ends with the episode, r_i's does not (never terminated, only bootstrapped),
+            # so reaching the target does not cost the curiosity still to come.
+            v_next = np.where(done[..., None], v_final, np.concatenate([v[1:], v_last[None]]))
+            if H == 1:
+                adv, ret = gae(r, v[..., 0], v_next[..., 0], terminated, done, cfg.gamma,
+                               cfg.gae_lambda)
+                ret = ret[..., None]
+            else:
+                adv_e, ret_e = gae(cfg.alpha * r_e_hat, v[..., 0], v_next[..., 0], terminated,
+                                   done, cfg.gamma, cfg.gae_lambda)
+                adv_i, ret_i = gae(beta * r_i_hat, v[..., 1], v_next[..., 1], np.zeros_like(done),
+                                   done, cfg.gamma, cfg.gae_lambda)
+                adv, ret = adv_e + adv_i, np.stack([ret_e, ret_i], axis=-1)
             show("16", adv=adv, ret=ret, v=v)
 
             # Lines 17-20: E epochs of minibatches of B, maximising Eq. (6) with Adam
@@ -942,7 +970,7 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
                 r_e_scale=float(r_e_norm.scale) if cfg.norm_r_e else 1.0,
                 r_i_scale=float(r_i_norm.scale) if rnd_on else float("nan"),
                 r_e_hat_max=float(np.abs(r_e_hat).max()), r_i_hat_max=float(np.abs(r_i_hat).max()),
-                explained_var=explained_variance(ret, v))
+                explained_var=explained_variance(ret.sum(-1), v.sum(-1)))
             for epoch in range(cfg.epochs):
                 kls = []
                 for mb in torch.as_tensor(rng.permutation(T * N)).split(cfg.batch_size):
@@ -953,7 +981,7 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
                     if cfg.adv_norm:
                         adv_mb = (adv_mb - adv_mb.mean()) / (adv_mb.std() + 1e-8)
                     policy_loss = ppo_loss(logp_new, data["logp"][mb], adv_mb, cfg.clip_eps)
-                    value_loss = 0.5 * (agent.value(s_mb) - data["ret"][mb]).pow(2).mean()
+                    value_loss = 0.5 * (agent.value(s_mb) - data["ret"][mb]).pow(2).sum(-1).mean()
                     entropy = agent.entropy(std)
                     loss = (policy_loss + cfg.vf_coef * value_loss - cfg.ent_coef * entropy
                             + cfg.bound_coef * bounds_loss(mu))
@@ -1955,9 +1983,14 @@ def explain_line(line, **v):
     if line == "15":
         return [f"r = {v['alpha']:g} r_e_hat + {v['beta']:g} r_i_hat:  {stats(v['r'])}"]
     if line == "16":
+        ret, val = v["ret"].sum(-1), v["v"].sum(-1)   # two value heads: their sum, r's value
+        heads = [] if v["ret"].shape[-1] == 1 else [
+            f"  of which r_e's head: {stats(v['ret'][..., 0])}",
+            f"  and r_i's head (its return runs on past an episode's end): "
+            f"{stats(v['ret'][..., 1])}"]
         return [f"advantages A_t (GAE):  {stats(v['adv'])}",
-                f"returns A_t + V(s_t): {stats(v['ret'])}",
-                f"the critic's V(s_t) explains {explained_variance(v['ret'], v['v']):.0%} of "
+                f"returns A_t + V(s_t): {stats(ret)}"] + heads + [
+                f"the critic's V(s_t) explains {explained_variance(ret, val):.0%} of "
                 "the returns' variance"]
     if line == "17-20":
         return [f"epoch {v['epoch']}/{v['epochs']} ({v['minibatches']} minibatches), the last's "

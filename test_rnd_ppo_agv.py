@@ -662,6 +662,36 @@ def test_rnd_input_and_r_i_window_reach_the_networks_and_line_13(tmp_path):
     assert ckpt["r_i_norm"]["rms"]["count"] > 2 * t_m      # every iteration's T_m counted
 
 
+def test_two_value_heads_end_r_e_s_return_at_a_touch_and_run_r_i_s_on(tmp_path, monkeypatch):
+    """value_heads 2 (the RND paper's and ML-Agents' way): line 16 runs GAE once per reward
+    stream. r_e's stream terminates at a touch; r_i's never does (at every episode end it is
+    bootstrapped from V_i(final obs)), and Eq. (6) gets the sum of the two advantages."""
+    near = agv.Scene("near", 10.0, (-1.4, 0.0), ((0.0, 0.0),), (), 40, 10.0)   # touched often
+    monkeypatch.setitem(agv.SCENES, "near", near)
+    calls, seen = [], []
+    real_gae, real_loss = agv.gae, agv.ppo_loss
+    monkeypatch.setattr(agv, "gae", lambda *a: calls.append((a, real_gae(*a))) or calls[-1][1])
+    monkeypatch.setattr(agv, "ppo_loss", lambda lp, old, adv, eps: seen.append(adv.clone())
+                        or real_loss(lp, old, adv, eps))
+    cfg = tiny_config(tmp_path, scene="near", value_heads=2, total_timesteps=64 + 128)
+    out = agv.train(cfg, quiet=True)
+    assert len(calls) == 2   # one iteration: r_e's stream, then r_i's
+    (r_e, v_e, v_e_next, term_e, done_e, *_), (adv_e, _) = calls[0]
+    (r_i, v_i, v_i_next, term_i, done_i, *_), (adv_i, _) = calls[1]
+    assert term_e.any() and (r_e == cfg.alpha * agv.R_GOAL).sum() == term_e.sum()
+    assert not term_i.any() and (done_i == done_e).all() and done_e.any()
+    assert (r_i > 0).all() and (v_i_next[done_i] != 0).all()   # bootstrapped at every end
+    epoch = torch.cat(seen[:len(seen) // cfg.epochs]).sort().values
+    np.testing.assert_allclose(epoch, np.sort((adv_e + adv_i).ravel()), rtol=1e-5, atol=1e-7)
+    ckpt = torch.load(os.path.join(out, "model.pt"), weights_only=True)
+    assert ckpt["agent"]["critic.4.weight"].shape[0] == 2 and ckpt["config"]["value_heads"] == 2
+    calls.clear()   # PPO has one reward, so one head and one GAE, whatever value_heads says
+    ppo = agv.train(dataclasses.replace(cfg, algo="ppo", out=str(tmp_path / "ppo")), quiet=True)
+    assert len(calls) == 1
+    ckpt = torch.load(os.path.join(ppo, "model.pt"), weights_only=True)
+    assert ckpt["agent"]["critic.4.weight"].shape[0] == 1
+
+
 def test_bounds_loss_is_zero_inside_the_action_box_and_pulls_the_mean_back():
     mu = torch.tensor([[0.5, -1.0], [1.5, -3.0]], requires_grad=True)
     loss = agv.bounds_loss(mu)
@@ -907,6 +937,7 @@ def test_ctrl_c_saves_everything_and_exits_130_saying_how_to_continue(tmp_path):
     (["--gamma", "1.5"], "gamma must lie in [0, 1]"),
     (["--device", "tpu"], "valid: auto, cpu, cuda"),
     (["--rnd-input", "rays"], "valid: all, position"),
+    (["--value-heads", "3"], "value_heads must be 1 or 2"),
     (["--seed", "-1"], "seed must be >= 0"),
     (["--total-timesteps", "1000"], "leaves no training after the 2,048 warm-up steps"),
 ])
