@@ -889,8 +889,10 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
                 obs, r_e[t], terminated[t], truncated, info = arena.step(a[t])  # env clips a
                 lap("env")
                 s_next[t], done[t] = info["final_obs"], terminated[t] | truncated
-                ends = done[t] if H == 2 else truncated   # where line 16 bootstraps V(final obs):
-                if ends.any():   # cut by MaxStep, and for r_i's head (non-episodic) at any end
+                # V(final obs), where line 16 bootstraps it: at a cut by MaxStep, and with two
+                # value heads at every end (r_i's head is non-episodic)
+                ends = done[t] if H == 2 else truncated
+                if ends.any():
                     with torch.inference_mode():
                         v_cut = agent.value(s_norm(s_next[t, ends]))
                     v_final[t, ends] = v_cut.cpu().numpy()
