@@ -107,8 +107,9 @@ class Config:
                               "(STD_MAX; README: the sweep)")
     r_i_window: int = _setting(0, "line 13 over how many discounted returns: 0, all of the run "
                                "(the RND paper's), so r_i_hat fades as novelty does; N > 0, "
-                               "about the last N, so the scale follows r_i down and solved runs "
-                               "go on wandering (README: the fourth sweep round)")
+                               "about the last N, so the scale follows r_i down and, with one "
+                               "value head, solved runs go on wandering (README: the fourth and "
+                               "fifth sweep rounds)")
     value_heads: int = _setting(1, "1: one critic V for r = alpha r_e_hat + beta r_i_hat (the "
                                 "paper's text); 2: a value head per reward (the RND paper's and "
                                 "ML-Agents' way), r_i's return going on past the episode's end, "
