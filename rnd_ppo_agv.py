@@ -83,6 +83,10 @@ class Config:
     batch_size: int = _setting(256, "B, minibatch size of the PPO and predictor updates")
     clip_eps: float = _setting(0.2, "epsilon of Eq. (6): how far one update may move the ratio")
     gamma: float = _setting(0.99, "discount: how far ahead rewards count")
+    gamma_i: float = _setting(0.99, "discount of r_i: line 13's discounted return and, with "
+                              "--value-heads 2, r_i's own GAE; then --gamma is r_e's alone (the "
+                              "RND paper: 0.99 for r_i, 0.999 for r_e; README: the eighth sweep "
+                              "round). With one head line 16 discounts the sum by --gamma")
     gae_lambda: float = _setting(0.95, "GAE lambda (Eq. (4) is lambda = 1): lower trades variance "
                                  "for bias")
     lr: float = _setting(3e-4, "Adam learning rate of policy and critic, decayed linearly to 0")
@@ -791,7 +795,7 @@ def validate(cfg, scene=None):
     if not (cfg.std_max >= 0 or cfg.std_max == -1):
         problems.append(f"std_max must be >= 0 (0: no cap) or -1 (the algorithm's own), got "
                         f"{cfg.std_max}")
-    for name in ("gamma", "gae_lambda"):
+    for name in ("gamma", "gamma_i", "gae_lambda"):
         if not 0 <= getattr(cfg, name) <= 1:
             problems.append(f"{name} must lie in [0, 1], got {getattr(cfg, name)}")
     if cfg.batch_size > cfg.num_envs * cfg.num_steps:
@@ -843,7 +847,7 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
     rnd_opt = torch.optim.Adam(rnd.f_hat.parameters(), lr=cfg.rnd_lr, fused=True)
     obs_rms = RunningMeanStd(OBS_DIM)
     r_e_norm = RewardNormaliser(N, cfg.gamma)
-    r_i_norm = RewardNormaliser(N, cfg.gamma, cfg.r_i_window or math.inf)
+    r_i_norm = RewardNormaliser(N, cfg.gamma_i, cfg.r_i_window or math.inf)
     show = explain or (lambda line, **values: None)   # --explain prints them; else a no-op
     show("1-3", agent=agent, rnd=rnd)
 
@@ -958,7 +962,7 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
                 adv_e, ret_e = gae(cfg.alpha * r_e_hat, v[..., 0], v_next[..., 0], terminated,
                                    done, cfg.gamma, cfg.gae_lambda)
                 adv_i, ret_i = gae(beta * r_i_hat, v[..., 1], v_next[..., 1], np.zeros_like(done),
-                                   done, cfg.gamma, cfg.gae_lambda)
+                                   done, cfg.gamma_i, cfg.gae_lambda)
                 adv, ret = adv_e + adv_i, np.stack([ret_e, ret_i], axis=-1)
             show("16", adv=adv, ret=ret, v=v)
 

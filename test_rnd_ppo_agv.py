@@ -692,6 +692,23 @@ def test_two_value_heads_end_r_e_s_return_at_a_touch_and_run_r_i_s_on(tmp_path, 
     assert ckpt["agent"]["critic.4.weight"].shape[0] == 1
 
 
+@pytest.mark.parametrize("heads", [1, 2])
+def test_gamma_i_discounts_r_i_and_gamma_r_e(heads, tmp_path, monkeypatch):
+    """gamma_i is r_i's discount: line 13 sums r_i's return with it, and with two value heads
+    r_i's GAE runs on it while r_e's runs on gamma (the RND paper's 0.99 and 0.999). One
+    critic has one discount for the sum: gamma."""
+    gammas, normalisers = [], []
+    real_gae, real_norm = agv.gae, agv.RewardNormaliser
+    monkeypatch.setattr(agv, "gae", lambda *a: gammas.append(a[5]) or real_gae(*a))
+    monkeypatch.setattr(agv, "RewardNormaliser", lambda n, gamma, *a: normalisers.append(gamma)
+                        or real_norm(n, gamma, *a))
+    cfg = tiny_config(tmp_path, value_heads=heads, gamma=0.999, gamma_i=0.9,
+                      total_timesteps=64 + 128)
+    agv.train(cfg, quiet=True)
+    assert normalisers == [0.999, 0.9]   # r_e's (used with --norm-r-e), then r_i's
+    assert gammas == ([0.999] if heads == 1 else [0.999, 0.9])
+
+
 def test_bounds_loss_is_zero_inside_the_action_box_and_pulls_the_mean_back():
     mu = torch.tensor([[0.5, -1.0], [1.5, -3.0]], requires_grad=True)
     loss = agv.bounds_loss(mu)
@@ -935,6 +952,7 @@ def test_ctrl_c_saves_everything_and_exits_130_saying_how_to_continue(tmp_path):
     (["--total-timesteps", "-5"], "total_timesteps must be at least 1"),
     (["--batch-size", "4096", "--num-envs", "4", "--num-steps", "64"], "larger than the rollout"),
     (["--gamma", "1.5"], "gamma must lie in [0, 1]"),
+    (["--gamma-i", "-0.1"], "gamma_i must lie in [0, 1]"),
     (["--device", "tpu"], "valid: auto, cpu, cuda"),
     (["--rnd-input", "rays"], "valid: all, position"),
     (["--value-heads", "3"], "value_heads must be 1 or 2"),
