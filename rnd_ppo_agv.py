@@ -82,11 +82,12 @@ class Config:
     epochs: int = _setting(3, "E, passes of PPO over T_m per iteration (line 17)")
     batch_size: int = _setting(256, "B, minibatch size of the PPO and predictor updates")
     clip_eps: float = _setting(0.2, "epsilon of Eq. (6): how far one update may move the ratio")
-    gamma: float = _setting(0.99, "discount: how far ahead rewards count")
+    gamma: float = _setting(-1.0, "discount of r_e (with --value-heads 1, of the one critic's "
+                            "r): how far ahead rewards count; -1: each algorithm's own, from the "
+                            "sweep: 0.999 for rnd_ppo, the RND paper's, 0.99 for ppo (GAMMA; "
+                            "README: the eighth sweep round)")
     gamma_i: float = _setting(0.99, "discount of r_i: line 13's discounted return and, with "
-                              "--value-heads 2, r_i's own GAE; then --gamma is r_e's alone (the "
-                              "RND paper: 0.99 for r_i, 0.999 for r_e; README: the eighth sweep "
-                              "round). With one head line 16 discounts the sum by --gamma")
+                              "--value-heads 2, r_i's own GAE (the RND paper: 0.99 for r_i)")
     gae_lambda: float = _setting(0.95, "GAE lambda (Eq. (4) is lambda = 1): lower trades variance "
                                  "for bias")
     lr: float = _setting(3e-4, "Adam learning rate of policy and critic, decayed linearly to 0")
@@ -109,17 +110,17 @@ class Config:
     std_max: float = _setting(-1.0, "largest std of the policy's Gaussian; 0: no cap; -1: each "
                               "algorithm's own, from the sweep: 1 for rnd_ppo, no cap for ppo "
                               "(STD_MAX; README: the sweep)")
-    r_i_window: int = _setting(0, "line 13 over how many discounted returns: 0, all of the run "
-                               "(the RND paper's), so r_i_hat fades as novelty does; N > 0, "
-                               "about the last N, so the scale follows r_i down and, with one "
-                               "value head, solved runs go on wandering (README: the fourth and "
-                               "fifth sweep rounds)")
-    value_heads: int = _setting(1, "1: one critic V for r = alpha r_e_hat + beta r_i_hat (the "
-                                "paper's text); 2: a value head per reward (the RND paper's and "
-                                "ML-Agents' way), r_i's return going on past the episode's end, "
-                                "so that reaching the target does not cost the curiosity still "
-                                "to come (README: the fifth sweep round). PPO has one reward, so "
-                                "one head")
+    r_i_window: int = _setting(10240, "line 13 over about the last N discounted returns, so "
+                               "that the scale follows r_i down and the curiosity does not fade "
+                               "away; 0: over all of the run (the RND paper's). With one value "
+                               "head a window keeps solved runs wandering (README: the fourth, "
+                               "fifth and eighth sweep rounds)")
+    value_heads: int = _setting(2, "2: a value head per reward (the RND paper's and ML-Agents' "
+                                "way), r_i's return going on past the episode's end, so that "
+                                "reaching the target does not cost the curiosity still to come; "
+                                "1: one critic V for r = alpha r_e_hat + beta r_i_hat (the "
+                                "paper's text; README: the fifth and eighth sweep rounds). PPO "
+                                "has one reward, so one head")
     hidden: int = _setting(128, "units per hidden layer of policy and critic (ML-Agents: 128)")
     layers: int = _setting(2, "hidden layers of policy and critic (ML-Agents: 2)")
     rnd_hidden: int = _setting(64, "units per hidden layer of f and f_hat")
@@ -664,6 +665,44 @@ class ActorCritic(nn.Module):
         return mu + std * torch.randn_like(mu)
 
 
+class Adam:
+    """Adam (Kingma and Ba, 2015), the optimiser of lines 12 and 20, written out step by step as
+    torch.optim.Adam computes it (its single-tensor path, the same numbers bit for bit). Why not
+    torch's own: creating a first torch.optim optimiser imports torch._dynamo, 0.8 s of start-up,
+    a twentieth of the headline run; a step of this one costs as much as torch's fused one."""
+
+    def __init__(self, params, lr, betas=(0.9, 0.999), eps=1e-8):
+        self.params, self.lr, self.betas, self.eps, self.steps = list(params), lr, betas, eps, 0
+        self.m = [torch.zeros_like(p) for p in self.params]   # running mean of each gradient
+        self.v = [torch.zeros_like(p) for p in self.params]   # ... and of its square
+
+    def zero_grad(self):
+        for p in self.params:
+            p.grad = None
+
+    @torch.no_grad()
+    def step(self):
+        beta1, beta2 = self.betas
+        self.steps += 1
+        step_size = self.lr / (1 - beta1 ** self.steps)   # the bias corrections of m and v
+        v_correction = math.sqrt(1 - beta2 ** self.steps)
+        for p, m, v in zip(self.params, self.m, self.v):
+            m.lerp_(p.grad, 1 - beta1)
+            v.mul_(beta2).addcmul_(p.grad, p.grad, value=1 - beta2)
+            p.addcdiv_(m, (v.sqrt() / v_correction).add_(self.eps), value=-step_size)
+
+    def state_dict(self):
+        return {"steps": self.steps, "lr": self.lr, "m": self.m, "v": self.v}
+
+    def load_state_dict(self, state):
+        for mine, saved in ((self.m, state["m"]), (self.v, state["v"])):
+            if [x.shape for x in mine] != [x.shape for x in saved]:
+                raise ValueError("its moments have other shapes than the parameters")
+            for x, y in zip(mine, saved):
+                x.copy_(y)
+        self.steps, self.lr = state["steps"], state["lr"]
+
+
 # The observation columns RND's networks see (Config.rnd_input). "all" is the paper's: the whole
 # normalised observation, 68 of whose 76 numbers are rays, and rays in one aisle look like rays
 # in the next. "position" is the AGV's and the target's x, z (columns 0, 2, 3, 5): novel then
@@ -743,10 +782,23 @@ def ppo_loss(logp, logp_old, adv, clip_eps):
 # on noise. PPO has nothing but that noise to explore with, and does better without a cap.
 STD_MAX = {"rnd_ppo": 1.0, "ppo": 0.0}
 
+# The discount of r_e that each algorithm does best with (the eighth sweep round). RND-PPO's
+# curiosity has its own value head and discount (gamma_i, 0.99), so r_e's can look far ahead, as
+# in the RND paper: with 0.99 a target 300 decisions away is worth 5 x 0.99^300 = 0.25 where the
+# route starts, little beside the curiosity, and with 0.999 it is worth 3.7. PPO's one stream
+# does worse with a longer horizon (12 and 11 of 20 development runs at 0.999 and 0.997,
+# against 16 at 0.99).
+GAMMA = {"rnd_ppo": 0.999, "ppo": 0.99}
+
 
 def std_cap(cfg):
     """cfg.std_max, or where it is -1, the algorithm's own (STD_MAX); 0 means no cap."""
     return STD_MAX[cfg.algo] if cfg.std_max == -1 else cfg.std_max
+
+
+def discount(cfg):
+    """cfg.gamma, or where it is -1, the algorithm's own (GAMMA)."""
+    return GAMMA[cfg.algo] if cfg.gamma == -1 else cfg.gamma
 
 
 def value_heads(cfg):
@@ -795,7 +847,10 @@ def validate(cfg, scene=None):
     if not (cfg.std_max >= 0 or cfg.std_max == -1):
         problems.append(f"std_max must be >= 0 (0: no cap) or -1 (the algorithm's own), got "
                         f"{cfg.std_max}")
-    for name in ("gamma", "gamma_i", "gae_lambda"):
+    if not (0 <= cfg.gamma <= 1 or cfg.gamma == -1):
+        problems.append(f"gamma must lie in [0, 1] or be -1 (the algorithm's own), got "
+                        f"{cfg.gamma}")
+    for name in ("gamma_i", "gae_lambda"):
         if not 0 <= getattr(cfg, name) <= 1:
             problems.append(f"{name} must lie in [0, 1], got {getattr(cfg, name)}")
     if cfg.batch_size > cfg.num_envs * cfg.num_steps:
@@ -835,7 +890,7 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
         cfg.device == "auto" and torch.cuda.is_available()) else "cpu")
     rnd_on = cfg.algo == "rnd_ppo"
     beta = cfg.beta if rnd_on else 0.0   # the PPO baseline: no intrinsic reward
-    T, N, H = cfg.num_steps, cfg.num_envs, value_heads(cfg)
+    T, N, H, gamma = cfg.num_steps, cfg.num_envs, value_heads(cfg), discount(cfg)
     rng = np.random.default_rng(cfg.seed)
     arena = AGVArena(scene or cfg.scene, N, seed=cfg.seed)
     obs, _ = arena.reset()
@@ -843,10 +898,10 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
     # Lines 1-3: initialise theta (policy and critic), phi (f, fixed) and phi_hat (f_hat).
     agent, rnd = make_networks(cfg, device)
     params = list(agent.parameters())
-    opt = torch.optim.Adam(params, lr=cfg.lr, eps=1e-5, fused=True)
-    rnd_opt = torch.optim.Adam(rnd.f_hat.parameters(), lr=cfg.rnd_lr, fused=True)
+    opt = Adam(params, lr=cfg.lr, eps=1e-5)
+    rnd_opt = Adam(rnd.f_hat.parameters(), lr=cfg.rnd_lr)
     obs_rms = RunningMeanStd(OBS_DIM)
-    r_e_norm = RewardNormaliser(N, cfg.gamma)
+    r_e_norm = RewardNormaliser(N, gamma)
     r_i_norm = RewardNormaliser(N, cfg.gamma_i, cfg.r_i_window or math.inf)
     show = explain or (lambda line, **values: None)   # --explain prints them; else a no-op
     show("1-3", agent=agent, rnd=rnd)
@@ -874,7 +929,7 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
         # Line 4: for m = 1 to M, M = total_timesteps / (num_envs x num_steps) iterations
         while global_step < cfg.total_timesteps and not stop["now"]:
             lr = cfg.lr * (1.0 - global_step / cfg.total_timesteps)   # linear decay
-            opt.param_groups[0]["lr"] = lr
+            opt.lr = lr
 
             # Line 5: collect T_m = {s_t, s_t+1, a_t, r_e_t} by running pi_theta for T decisions.
             # s_t is stored normalised, as the policy saw it: line 6 moves the statistics, and
@@ -950,17 +1005,18 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
             r = cfg.alpha * r_e_hat + beta * r_i_hat
             show("15", r=r, alpha=cfg.alpha, beta=beta)
             # Line 16: advantages with the value (GAE; Eq. (4) is its lambda = 1 case). With two
-            # value heads line 15's sum is taken over the advantages of its two parts instead:
-            # r_e's ends with the episode, r_i's does not (never terminated, only bootstrapped),
-            # so reaching the target does not cost the curiosity still to come.
+            # value heads (RND-PPO's default) line 15's sum is taken over the advantages of its
+            # two parts instead, each with its own discount: r_e's ends with the episode, r_i's
+            # does not (never terminated, only bootstrapped), so reaching the target does not
+            # cost the curiosity still to come. PPO, and --value-heads 1, take the paper's line.
             v_next = np.where(done[..., None], v_final, np.concatenate([v[1:], v_last[None]]))
             if H == 1:
-                adv, ret = gae(r, v[..., 0], v_next[..., 0], terminated, done, cfg.gamma,
+                adv, ret = gae(r, v[..., 0], v_next[..., 0], terminated, done, gamma,
                                cfg.gae_lambda)
                 ret = ret[..., None]
             else:
                 adv_e, ret_e = gae(cfg.alpha * r_e_hat, v[..., 0], v_next[..., 0], terminated,
-                                   done, cfg.gamma, cfg.gae_lambda)
+                                   done, gamma, cfg.gae_lambda)
                 adv_i, ret_i = gae(beta * r_i_hat, v[..., 1], v_next[..., 1], np.zeros_like(done),
                                    done, cfg.gamma_i, cfg.gae_lambda)
                 adv, ret = adv_e + adv_i, np.stack([ret_e, ret_i], axis=-1)

@@ -608,9 +608,10 @@ def test_checkpoint_holds_exactly_what_training_ended_with(tmp_path, monkeypatch
     ckpt = torch.load(os.path.join(out, "model.pt"), weights_only=True)
     assert ckpt["global_step"] == 64 + 2 * 128
     for name in ("opt", "rnd_opt"):   # the optimisers' moments too, for --resume
-        saved = ckpt[name]["state"]
-        for k, state in live[name].state_dict()["state"].items():
-            assert torch.equal(saved[k]["exp_avg"], state["exp_avg"])
+        assert ckpt[name]["steps"] == live[name].steps > 0
+        for moment in ("m", "v"):
+            for saved, trained in zip(ckpt[name][moment], getattr(live[name], moment)):
+                assert torch.equal(saved, trained)
     e1, e2 = (agv.evaluate(os.path.join(out, "model.pt"), episodes=3) for _ in range(2))
     for p1, p2 in zip(e1["paths"], e2["paths"]):
         np.testing.assert_array_equal(p1, p2)
@@ -626,14 +627,13 @@ def test_resume_continues_the_step_count_optimiser_and_normalisers(tmp_path):
     rows = agv.read_metrics(os.path.join(out, "metrics.csv"))
     assert [r["global_step"] for r in rows] == [64 + k * 128 for k in range(1, 5)]
     assert second["global_step"] == 64 + 4 * 128
-    adam_steps = lambda c: next(iter(c["opt"]["state"].values()))["step"].item()
-    assert adam_steps(second) == adam_steps(first) + 2 * cfg.epochs * 2   # 2 minibatches/epoch
+    assert second["opt"]["steps"] == first["opt"]["steps"] + 2 * cfg.epochs * 2   # 2 per epoch
     assert second["obs_rms"]["count"] == pytest.approx(first["obs_rms"]["count"] + 2 * 128)
 
 
 def test_ppo_leaves_the_predictor_untouched_and_rnd_ppo_never_trains_f(tmp_path):
-    fresh_agent, fresh_rnd = agv.make_networks(tiny_config(tmp_path))
     for algo in ("ppo", "rnd_ppo"):
+        fresh_agent, fresh_rnd = agv.make_networks(tiny_config(tmp_path, algo=algo))
         out = agv.train(tiny_config(tmp_path / algo, algo=algo), quiet=True)
         rnd = torch.load(os.path.join(out, "model.pt"), weights_only=True)["rnd"]
         for name, p in fresh_rnd.state_dict().items():
@@ -709,6 +709,33 @@ def test_gamma_i_discounts_r_i_and_gamma_r_e(heads, tmp_path, monkeypatch):
     assert gammas == ([0.999] if heads == 1 else [0.999, 0.9])
 
 
+def test_our_adam_is_torch_s_adam_bit_for_bit():
+    """The Adam written out in the file takes the steps torch.optim.Adam (single-tensor) takes,
+    with a learning rate that changes between steps as line 4's decay does."""
+    torch.manual_seed(0)
+    shapes = [(128, 76), (128,), (2, 128), (2,), (1,)]
+    ours = [torch.randn(s, requires_grad=True) for s in shapes]
+    theirs = [p.detach().clone().requires_grad_() for p in ours]
+    opt, ref = agv.Adam(ours, lr=3e-4, eps=1e-5), torch.optim.Adam(theirs, lr=3e-4, eps=1e-5,
+                                                                    foreach=False)
+    for step in range(50):
+        grads = [torch.randn(s) * 10.0 ** (step % 5 - 3) for s in shapes]
+        opt.lr = ref.param_groups[0]["lr"] = 3e-4 * (1 - step / 50)
+        opt.zero_grad()
+        ref.zero_grad()
+        for p, q, g in zip(ours, theirs, grads):
+            p.grad, q.grad = g.clone(), g.clone()
+        opt.step()
+        ref.step()
+        for p, q in zip(ours, theirs):
+            assert torch.equal(p, q), step
+    assert all(p.grad is None for p in (opt.zero_grad() or ours))
+    restored = agv.Adam([p.detach().clone().requires_grad_() for p in ours], lr=1.0)
+    restored.load_state_dict(opt.state_dict())
+    assert restored.steps == 50 and restored.lr == opt.lr
+    assert all(torch.equal(a, b) for a, b in zip(restored.v, opt.v))
+
+
 def test_bounds_loss_is_zero_inside_the_action_box_and_pulls_the_mean_back():
     mu = torch.tensor([[0.5, -1.0], [1.5, -3.0]], requires_grad=True)
     loss = agv.bounds_loss(mu)
@@ -781,9 +808,10 @@ def test_advantages_reach_eq6_raw_or_normalised_per_minibatch(adv_norm, tmp_path
     if adv_norm:
         for adv in seen:
             assert abs(adv.mean().item()) < 1e-5 and adv.std().item() == pytest.approx(1, 1e-4)
-    else:   # each epoch passes every advantage of GAE once, as it is
+    else:   # each epoch passes every advantage of GAE once, as it is (r_e's plus r_i's)
         epoch = torch.cat(seen[:per_epoch]).sort().values
-        np.testing.assert_allclose(epoch, np.sort(made[0][0].ravel()), rtol=1e-6)
+        adv = sum(advantages for advantages, _ in made)
+        np.testing.assert_allclose(epoch, np.sort(adv.ravel()), rtol=1e-5, atol=1e-7)
 
 
 def test_a_late_goal_reward_is_blown_up_by_line_14_s_normaliser_so_r_e_stays_raw():
@@ -1384,8 +1412,7 @@ def test_checkpoint_holds_only_plain_types(tmp_path):
                 assert isinstance(k, (str, int)), path
                 walk(v, f"{path}.{k}")
         elif isinstance(x, (list, tuple)):
-            # torch's own Adam state_dict keeps its betas as a tuple; nothing else may
-            assert isinstance(x, list) or path.endswith(".betas"), path
+            assert isinstance(x, list), path
             for i, v in enumerate(x):
                 walk(v, f"{path}[{i}]")
         else:
