@@ -1020,7 +1020,7 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
                 adv_i, ret_i = gae(beta * r_i_hat, v[..., 1], v_next[..., 1], np.zeros_like(done),
                                    done, cfg.gamma_i, cfg.gae_lambda)
                 adv, ret = adv_e + adv_i, np.stack([ret_e, ret_i], axis=-1)
-            show("16", adv=adv, ret=ret, v=v)
+            show("16", adv=adv, ret=ret, v=v, gamma=gamma, gamma_i=cfg.gamma_i)
 
             # Lines 17-20: E epochs of minibatches of B, maximising Eq. (6) with Adam
             data = {k: torch.as_tensor(x.reshape(T * N, *x.shape[2:]), dtype=torch.float32,
@@ -2047,11 +2047,13 @@ def explain_line(line, **v):
         return [f"r = {v['alpha']:g} r_e_hat + {v['beta']:g} r_i_hat:  {stats(v['r'])}"]
     if line == "16":
         ret, val = v["ret"].sum(-1), v["v"].sum(-1)   # two value heads: their sum, r's value
-        heads = [] if v["ret"].shape[-1] == 1 else [
-            f"  of which r_e's head: {stats(v['ret'][..., 0])}",
-            f"  and r_i's head (its return runs on past an episode's end): "
+        one = v["ret"].shape[-1] == 1
+        heads = [] if one else [
+            f"  of which r_e's head (gamma {v['gamma']:g}): {stats(v['ret'][..., 0])}",
+            f"  and r_i's head (gamma {v['gamma_i']:g}, runs on past episode ends): "
             f"{stats(v['ret'][..., 1])}"]
-        return [f"advantages A_t (GAE):  {stats(v['adv'])}",
+        return [f"advantages A_t (GAE" + (f", gamma {v['gamma']:g}" if one else ", r_e's + r_i's")
+                + f"):  {stats(v['adv'])}",
                 f"returns A_t + V(s_t): {stats(ret)}"] + heads + [
                 f"the critic's V(s_t) explains {explained_variance(ret, val):.0%} of "
                 "the returns' variance"]
