@@ -8,8 +8,9 @@ Reading order (search for a section's title):
   Config                 every setting of a run, each also a command-line flag
   Section II             the arena: Scene, SCENES and the shelves, pymunk physics, Eq. (2)
                          reward (r_e), the 76-float observation, cast_rays, AGVArena
-  Section III            RunningMeanStd and RewardNormaliser, ActorCritic (pi_theta, V), RND
-                         (f, f_hat, Eq. (3) r_i), gae (Eq. (4) generalised), ppo_loss (Eqs. 5-6)
+  Section III            RunningMeanStd and RewardNormaliser, ActorCritic (pi_theta, V), Adam,
+                         RND (f, f_hat, Eq. (3) r_i), gae (Eq. (4) generalised), ppo_loss
+                         (Eqs. 5-6)
   Algorithm 1            train(): lines 1-20 of the pseudocode, each block marked "Line k"
   Run files              RunFiles: config.json, metrics.csv, model.pt, resume, Ctrl-C, and
                          what the program does about each fault (RunError, Interrupted)
