@@ -131,7 +131,10 @@ class Config:
                               "the third sweep round)")
     warmup_steps: int = _setting(2048, "random-policy decisions that warm up the observation "
                                  "normaliser before iteration 1 (counted as steps)")
-    torch_threads: int = _setting(1, "torch CPU threads; small MLPs run fastest on 1")
+    torch_threads: int = _setting(1, "torch CPU threads; small MLPs run fastest on 1. With more, "
+                                  "torch may split a tensor between threads and round it "
+                                  "differently from one call to the next (measured on Adam's "
+                                  "steps), so a seed need not repeat bit for bit")
 
 # =============================================================================================
 # Section II -- the AGV path-planning arena
@@ -668,9 +671,10 @@ class ActorCritic(nn.Module):
 
 class Adam:
     """Adam (Kingma and Ba, 2015), the optimiser of lines 12 and 20, written out step by step as
-    torch.optim.Adam computes it (its single-tensor path, the same numbers bit for bit). Why not
-    torch's own: creating a first torch.optim optimiser imports torch._dynamo, 0.8 s of start-up,
-    a twentieth of the headline run; a step of this one costs as much as torch's fused one."""
+    torch.optim.Adam computes it (its single-tensor path: on one torch thread, the same numbers
+    bit for bit). Why not torch's own: creating a first torch.optim optimiser imports
+    torch._dynamo, 0.8 s of start-up, a twentieth of the headline run; a step of this one costs
+    as much as torch's fused one."""
 
     def __init__(self, params, lr, betas=(0.9, 0.999), eps=1e-8):
         self.params, self.lr, self.betas, self.eps, self.steps = list(params), lr, betas, eps, 0
@@ -696,6 +700,9 @@ class Adam:
         return {"steps": self.steps, "lr": self.lr, "m": self.m, "v": self.v}
 
     def load_state_dict(self, state):
+        if "m" not in state:   # torch.optim.Adam's, in a model.pt from before this class
+            raise ValueError("its optimiser state is not this file's Adam (a model.pt saved "
+                             "before commit bff2ceb, by torch.optim.Adam?)")
         for mine, saved in ((self.m, state["m"]), (self.v, state["v"])):
             if [x.shape for x in mine] != [x.shape for x in saved]:
                 raise ValueError("its moments have other shapes than the parameters")

@@ -711,7 +711,19 @@ def test_gamma_i_discounts_r_i_and_gamma_r_e(heads, tmp_path, monkeypatch):
 
 def test_our_adam_is_torch_s_adam_bit_for_bit():
     """The Adam written out in the file takes the steps torch.optim.Adam (single-tensor) takes,
-    with a learning rate that changes between steps as line 4's decay does."""
+    with a learning rate that changes between steps as line 4's decay does. On one torch thread,
+    as train() runs: on two, torch's elementwise kernels split a tensor between the threads and
+    now and then round the second half differently from one call to the next (measured: 3 of 12
+    fresh processes), whichever Adam makes the calls."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        check_adam_steps()
+    finally:
+        torch.set_num_threads(threads)
+
+
+def check_adam_steps():
     torch.manual_seed(0)
     shapes = [(128, 76), (128,), (2, 128), (2,), (1,)]
     ours = [torch.randn(s, requires_grad=True) for s in shapes]
@@ -1186,6 +1198,21 @@ def test_a_bad_model_file_gets_one_line_for_eval_and_resume(kind, finished_run, 
         assert agv.main(action) == 1, (kind, action)
         assert path in one_error_line(capsys)
     assert sorted(os.listdir(tmp_path)) == ["model.pt"]   # nothing written beside it
+
+
+def test_a_model_of_torch_s_adam_evaluates_and_refuses_to_resume_in_one_line(finished_run,
+                                                                             tmp_path, capsys):
+    """A model.pt from before the written-out Adam holds torch.optim.Adam's state: it still
+    evaluates, and --resume says in one line why it cannot go on, writing nothing."""
+    ckpt = torch.load(finished_run / "model.pt", weights_only=True)
+    agent, _ = agv.make_networks(agv.Config(**ckpt["config"]))
+    path = tmp_path / "model.pt"
+    torch.save({**ckpt, "opt": torch.optim.Adam(agent.parameters()).state_dict()}, path)
+    assert agv.main(["--eval", str(path), "--episodes", "1"]) == 0
+    capsys.readouterr()
+    assert agv.main(["--resume", str(path), "--total-timesteps", "5000"]) == 1
+    assert "not this file's Adam" in one_error_line(capsys)
+    assert sorted(os.listdir(tmp_path)) == ["model.pt"]
 
 
 def test_a_bad_place_gets_one_line(tmp_path, capsys, monkeypatch):
