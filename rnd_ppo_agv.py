@@ -2060,8 +2060,8 @@ def explain_line(line, **v):
             f"  of which r_e's head (gamma {v['gamma']:g}): {stats(v['ret'][..., 0])}",
             f"  and r_i's head (gamma {v['gamma_i']:g}, runs on past episode ends): "
             f"{stats(v['ret'][..., 1])}"]
-        return [f"advantages A_t (GAE" + (f", gamma {v['gamma']:g}" if one else ", r_e's + r_i's")
-                + f"):  {stats(v['adv'])}",
+        of = f"gamma {v['gamma']:g}" if one else "r_e's + r_i's"
+        return [f"advantages A_t (GAE, {of}):  {stats(v['adv'])}",
                 f"returns A_t + V(s_t): {stats(ret)}"] + heads + [
                 f"the critic's V(s_t) explains {explained_variance(ret, val):.0%} of "
                 "the returns' variance"]

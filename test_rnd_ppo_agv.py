@@ -649,7 +649,8 @@ def test_ppo_leaves_the_predictor_untouched_and_rnd_ppo_never_trains_f(tmp_path)
 
 def test_rnd_input_and_r_i_window_reach_the_networks_and_line_13(tmp_path):
     """The two switches the sweeps tried act in train(): RND's first layer takes the 4 position
-    columns, and line 13's statistics stop counting at the window (the default counts all)."""
+    columns, and line 13's statistics stop counting at the window (the default's 10,240 is
+    longer than this run, so it counts every iteration)."""
     t_m = TINY["num_envs"] * TINY["num_steps"]
     out = agv.train(tiny_config(tmp_path / "switched", rnd_input="position", r_i_window=t_m),
                     quiet=True)
