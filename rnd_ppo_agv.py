@@ -673,37 +673,60 @@ class Adam:
     """Adam (Kingma and Ba, 2015), the optimiser of lines 12 and 20, written out step by step as
     torch.optim.Adam computes it (its single-tensor path: on one torch thread, the same numbers
     bit for bit). Why not torch's own: creating a first torch.optim optimiser imports
-    torch._dynamo, 0.8 s of start-up, a twentieth of the headline run; a step of this one costs
-    as much as torch's fused one."""
+    torch._dynamo, 0.8 s of start-up, a twentieth of the headline run.
+
+    The parameters are gathered into one flat vector, `flat`, and each becomes a view into it,
+    so that a step is five tensor operations on all the numbers at once instead of five per
+    weight and bias: on networks this small each operation's fixed cost, not its arithmetic, is
+    what a step spends (the same numbers: each number gets the same arithmetic)."""
 
     def __init__(self, params, lr, betas=(0.9, 0.999), eps=1e-8):
         self.params, self.lr, self.betas, self.eps, self.steps = list(params), lr, betas, eps, 0
-        self.m = [torch.zeros_like(p) for p in self.params]   # running mean of each gradient
-        self.v = [torch.zeros_like(p) for p in self.params]   # ... and of its square
+        with torch.no_grad():
+            self.flat = torch.cat([p.reshape(-1) for p in self.params])
+        for p, view in zip(self.params, self.per_parameter(self.flat)):
+            p.data = view   # p's numbers now live in flat: a step of flat moves p
+        self.m = torch.zeros_like(self.flat)   # running mean of the gradient
+        self.v = torch.zeros_like(self.flat)   # ... and of its square
+
+    def per_parameter(self, flat):
+        """A flat vector such as flat, m or v as one view per parameter, in its shape."""
+        return [x.view_as(p) for x, p in
+                zip(flat.split([p.numel() for p in self.params]), self.params)]
 
     def zero_grad(self):
         for p in self.params:
             p.grad = None
 
     @torch.no_grad()
-    def step(self):
+    def step(self, max_grad_norm=math.inf):
+        """One step on the gradients of the last backward(), first scaled down together to a
+        norm of at most max_grad_norm (PPO's gradient clipping; torch.nn.utils.clip_grad_norm_
+        does the same, with the norm summed per tensor first, as here)."""
+        g = torch.cat([p.grad.reshape(-1) for p in self.params])   # the gradient, flat
+        if max_grad_norm < math.inf:
+            norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(p.grad)
+                                                         for p in self.params]))
+            g.mul_((max_grad_norm / (norm + 1e-6)).clamp(max=1.0))
         beta1, beta2 = self.betas
         self.steps += 1
         step_size = self.lr / (1 - beta1 ** self.steps)   # the bias corrections of m and v
         v_correction = math.sqrt(1 - beta2 ** self.steps)
-        for p, m, v in zip(self.params, self.m, self.v):
-            m.lerp_(p.grad, 1 - beta1)
-            v.mul_(beta2).addcmul_(p.grad, p.grad, value=1 - beta2)
-            p.addcdiv_(m, (v.sqrt() / v_correction).add_(self.eps), value=-step_size)
+        self.m.lerp_(g, 1 - beta1)
+        self.v.mul_(beta2).addcmul_(g, g, value=1 - beta2)
+        self.flat.addcdiv_(self.m, (self.v.sqrt() / v_correction).add_(self.eps),
+                           value=-step_size)
 
-    def state_dict(self):
-        return {"steps": self.steps, "lr": self.lr, "m": self.m, "v": self.v}
+    def state_dict(self):   # the moments one tensor per parameter, as torch.optim keeps them
+        return {"steps": self.steps, "lr": self.lr, "m": self.per_parameter(self.m),
+                "v": self.per_parameter(self.v)}
 
     def load_state_dict(self, state):
         if "m" not in state:   # torch.optim.Adam's, in a model.pt from before this class
             raise ValueError("its optimiser state is not this file's Adam (a model.pt saved "
                              "before commit bff2ceb, by torch.optim.Adam?)")
         for mine, saved in ((self.m, state["m"]), (self.v, state["v"])):
+            mine = self.per_parameter(mine)
             if [x.shape for x in mine] != [x.shape for x in saved]:
                 raise ValueError("its moments have other shapes than the parameters")
             for x, y in zip(mine, saved):
@@ -905,8 +928,7 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
 
     # Lines 1-3: initialise theta (policy and critic), phi (f, fixed) and phi_hat (f_hat).
     agent, rnd = make_networks(cfg, device)
-    params = list(agent.parameters())
-    opt = Adam(params, lr=cfg.lr, eps=1e-5)
+    opt = Adam(agent.parameters(), lr=cfg.lr, eps=1e-5)
     rnd_opt = Adam(rnd.f_hat.parameters(), lr=cfg.rnd_lr)
     obs_rms = RunningMeanStd(OBS_DIM)
     r_e_norm = RewardNormaliser(N, gamma)
@@ -1060,8 +1082,7 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
                         check_finite(name, x.item(), global_step)   # before any step
                     opt.zero_grad()
                     loss.backward()
-                    nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
-                    opt.step()
+                    opt.step(max_grad_norm=cfg.max_grad_norm)   # the gradient clipped, then Adam
                     # the step's approximate KL (http://joschu.net/blog/kl-approx.html):
                     # metrics.csv reports the last epoch's, --explain every epoch's
                     if explain or epoch == cfg.epochs - 1:

@@ -610,8 +610,10 @@ def test_checkpoint_holds_exactly_what_training_ended_with(tmp_path, monkeypatch
     for name in ("opt", "rnd_opt"):   # the optimisers' moments too, for --resume
         assert ckpt[name]["steps"] == live[name].steps > 0
         for moment in ("m", "v"):
-            for saved, trained in zip(ckpt[name][moment], getattr(live[name], moment)):
-                assert torch.equal(saved, trained)
+            trained = live[name].state_dict()[moment]
+            assert len(ckpt[name][moment]) == len(trained) > 0
+            for saved, now in zip(ckpt[name][moment], trained):
+                assert torch.equal(saved, now)
     e1, e2 = (agv.evaluate(os.path.join(out, "model.pt"), episodes=3) for _ in range(2))
     for p1, p2 in zip(e1["paths"], e2["paths"]):
         np.testing.assert_array_equal(p1, p2)
@@ -712,10 +714,12 @@ def test_gamma_i_discounts_r_i_and_gamma_r_e(heads, tmp_path, monkeypatch):
 
 def test_our_adam_is_torch_s_adam_bit_for_bit():
     """The Adam written out in the file takes the steps torch.optim.Adam (single-tensor) takes,
-    with a learning rate that changes between steps as line 4's decay does. On one torch thread,
-    as train() runs: on two, torch's elementwise kernels split a tensor between the threads and
-    now and then round the second half differently from one call to the next (measured: 3 of 12
-    fresh processes), whichever Adam makes the calls."""
+    with a learning rate that changes between steps as line 4's decay does, and clips the
+    gradient as torch.nn.utils.clip_grad_norm_ does (with gradients small enough to pass and
+    large enough to be scaled down). On one torch thread, as train() runs: on two, torch's
+    elementwise kernels split a tensor between the threads and now and then round the second
+    half differently from one call to the next (measured: 3 of 12 fresh processes), whichever
+    Adam makes the calls."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -726,11 +730,12 @@ def test_our_adam_is_torch_s_adam_bit_for_bit():
 
 def check_adam_steps():
     torch.manual_seed(0)
-    shapes = [(128, 76), (128,), (2, 128), (2,), (1,)]
+    shapes = [p.shape for p in agv.ActorCritic(heads=2).parameters()]   # train()'s theta
     ours = [torch.randn(s, requires_grad=True) for s in shapes]
     theirs = [p.detach().clone().requires_grad_() for p in ours]
     opt, ref = agv.Adam(ours, lr=3e-4, eps=1e-5), torch.optim.Adam(theirs, lr=3e-4, eps=1e-5,
                                                                     foreach=False)
+    clipped = 0
     for step in range(50):
         grads = [torch.randn(s) * 10.0 ** (step % 5 - 3) for s in shapes]
         opt.lr = ref.param_groups[0]["lr"] = 3e-4 * (1 - step / 50)
@@ -738,15 +743,26 @@ def check_adam_steps():
         ref.zero_grad()
         for p, q, g in zip(ours, theirs, grads):
             p.grad, q.grad = g.clone(), g.clone()
-        opt.step()
+        max_norm = 0.5 if step >= 25 else math.inf   # the second half with PPO's clipping
+        if max_norm < math.inf:
+            clipped += torch.nn.utils.clip_grad_norm_(theirs, max_norm).item() > max_norm
+        opt.step(max_grad_norm=max_norm)
         ref.step()
-        for p, q in zip(ours, theirs):
+        m, v = opt.per_parameter(opt.m), opt.per_parameter(opt.v)
+        for p, q, m_p, v_p in zip(ours, theirs, m, v):   # the moments show the clipped gradient
             assert torch.equal(p, q), step
+            assert torch.equal(m_p, ref.state[q]["exp_avg"]), step
+            assert torch.equal(v_p, ref.state[q]["exp_avg_sq"]), step
+    assert 0 < clipped < 25   # both cases met: scaled down, and passed unchanged
+    # the parameters live in one flat vector: a step of it is a step of each of them
+    assert all(p.data_ptr() == view.data_ptr() for p, view in
+               zip(ours, opt.per_parameter(opt.flat)))
     assert all(p.grad is None for p in (opt.zero_grad() or ours))
     restored = agv.Adam([p.detach().clone().requires_grad_() for p in ours], lr=1.0)
     restored.load_state_dict(opt.state_dict())
     assert restored.steps == 50 and restored.lr == opt.lr
-    assert all(torch.equal(a, b) for a, b in zip(restored.v, opt.v))
+    assert torch.equal(restored.m, opt.m) and torch.equal(restored.v, opt.v)
+    assert [x.shape for x in opt.state_dict()["v"]] == [torch.Size(s) for s in shapes]
 
 
 def test_bounds_loss_is_zero_inside_the_action_box_and_pulls_the_mean_back():
