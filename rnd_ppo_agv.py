@@ -91,7 +91,10 @@ class Config:
                               "--value-heads 2, r_i's own GAE (the RND paper: 0.99 for r_i)")
     gae_lambda: float = _setting(0.95, "GAE lambda (Eq. (4) is lambda = 1): lower trades variance "
                                  "for bias")
-    lr: float = _setting(3e-4, "Adam learning rate of policy and critic, decayed linearly to 0")
+    lr: float = _setting(3e-4, "Adam learning rate of policy and critic (see --lr-decay)")
+    lr_decay: bool = _setting(True, "decay --lr linearly to 0 over total_timesteps (CleanRL's "
+                              "and ML-Agents' way); --no-lr-decay keeps it at --lr (the RND "
+                              "paper's and SB3's; README: the ninth sweep round)")
     rnd_lr: float = _setting(1e-3, "Adam learning rate of the RND predictor f_hat: higher makes "
                              "visited places lose their novelty sooner (ML-Agents uses 1e-4)")
     ent_coef: float = _setting(0.01, "entropy bonus: keeps the policy's noise from collapsing "
@@ -832,6 +835,11 @@ def discount(cfg):
     return GAMMA[cfg.algo] if cfg.gamma == -1 else cfg.gamma
 
 
+def learning_rate(cfg, global_step):
+    """Adam's step size for the iteration that starts at global_step (lines 4 and 20)."""
+    return cfg.lr * (1.0 - global_step / cfg.total_timesteps if cfg.lr_decay else 1.0)
+
+
 def value_heads(cfg):
     """cfg.value_heads for RND-PPO; 1 for PPO, which has no r_i."""
     return cfg.value_heads if cfg.algo == "rnd_ppo" else 1
@@ -958,8 +966,7 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
     with deferred_interrupt() as stop, files:   # leaving saves model.pt (and curves.png)
         # Line 4: for m = 1 to M, M = total_timesteps / (num_envs x num_steps) iterations
         while global_step < cfg.total_timesteps and not stop["now"]:
-            lr = cfg.lr * (1.0 - global_step / cfg.total_timesteps)   # linear decay
-            opt.lr = lr
+            lr = opt.lr = learning_rate(cfg, global_step)
 
             # Line 5: collect T_m = {s_t, s_t+1, a_t, r_e_t} by running pi_theta for T decisions.
             # s_t is stored normalised, as the policy saw it: line 6 moves the statistics, and
@@ -1210,7 +1217,7 @@ class RunFiles:
                 step = load_checkpoint(path)["global_step"]
                 os.replace(path, os.path.join(self.out, f"model_step{step}.pt"))
         if not self.quiet:
-            lr = self.cfg.lr * (1 - self.step0 / self.cfg.total_timesteps)
+            lr = learning_rate(self.cfg, self.step0)
             print(f"extending the run from {old_total:,} to {self.cfg.total_timesteps:,} steps: "
                   f"the learning rate follows the new length's schedule ({lr:.3g} now); the "
                   "snapshots of the old length are now model_step<step>.pt", flush=True)

@@ -1140,6 +1140,19 @@ def test_resume_from_a_snapshot_refuses_to_rewind_its_run(finished_run, tmp_path
     assert files_of(run) == before
 
 
+def test_the_learning_rate_decays_linearly_to_0_unless_no_lr_decay(tmp_path):
+    """Line 4's schedule: each iteration's lr (metrics.csv) is lr x (1 - its first step / total)
+    by default, and lr itself with --no-lr-decay."""
+    for decay in (True, False):
+        cfg = tiny_config(tmp_path / str(decay), lr_decay=decay)
+        rows = agv.read_metrics(os.path.join(agv.train(cfg, quiet=True), "metrics.csv"))
+        assert len(rows) == 3
+        for r in rows:   # 128 decisions per iteration; the lr is the one it started with
+            share = 1 - (r["global_step"] - 128) / cfg.total_timesteps if decay else 1.0
+            assert r["lr"] == pytest.approx(cfg.lr * share, rel=1e-6)
+    assert rows[-1]["lr"] == cfg.lr   # the last iteration of a constant schedule: no decay
+
+
 def test_extending_a_run_follows_the_new_length_and_renames_old_snapshots(finished_run, tmp_path):
     run = copy_run(finished_run, tmp_path / "e")
     old = agv.read_metrics(run / "metrics.csv")
