@@ -92,9 +92,10 @@ class Config:
     gae_lambda: float = _setting(0.95, "GAE lambda (Eq. (4) is lambda = 1): lower trades variance "
                                  "for bias")
     lr: float = _setting(3e-4, "Adam learning rate of policy and critic (see --lr-decay)")
-    lr_decay: bool = _setting(True, "decay --lr linearly to 0 over total_timesteps (CleanRL's "
-                              "and ML-Agents' way); --no-lr-decay keeps it at --lr (the RND "
-                              "paper's and SB3's; README: the ninth sweep round)")
+    lr_decay: bool = _setting(False, "decay --lr linearly to 0 over total_timesteps (CleanRL's "
+                              "and ML-Agents' way). Off: --lr throughout (the RND paper's and "
+                              "SB3's), so that a run still finding a target late can still "
+                              "learn it (README: the ninth sweep round)")
     rnd_lr: float = _setting(1e-3, "Adam learning rate of the RND predictor f_hat: higher makes "
                              "visited places lose their novelty sooner (ML-Agents uses 1e-4)")
     ent_coef: float = _setting(0.01, "entropy bonus: keeps the policy's noise from collapsing "

@@ -1140,9 +1140,9 @@ def test_resume_from_a_snapshot_refuses_to_rewind_its_run(finished_run, tmp_path
     assert files_of(run) == before
 
 
-def test_the_learning_rate_decays_linearly_to_0_unless_no_lr_decay(tmp_path):
-    """Line 4's schedule: each iteration's lr (metrics.csv) is lr x (1 - its first step / total)
-    by default, and lr itself with --no-lr-decay."""
+def test_the_learning_rate_stays_or_with_lr_decay_falls_linearly_to_0(tmp_path):
+    """Line 4's schedule: each iteration's lr (metrics.csv) is lr itself by default, and
+    lr x (1 - its first step / total) with --lr-decay."""
     for decay in (True, False):
         cfg = tiny_config(tmp_path / str(decay), lr_decay=decay)
         rows = agv.read_metrics(os.path.join(agv.train(cfg, quiet=True), "metrics.csv"))
@@ -1160,7 +1160,8 @@ def test_extending_a_run_follows_the_new_length_and_renames_old_snapshots(finish
     steps = {p.name: torch.load(p, weights_only=True)["global_step"]
              for p in run.glob("model_*pct.pt")}
     cfg = agv.Config(**{**torch.load(run / "model.pt", weights_only=True)["config"],
-                        "total_timesteps": 64 + 16 * 128, "out": str(run)})
+                        "total_timesteps": 64 + 16 * 128, "out": str(run),
+                        "lr_decay": True})   # a schedule that depends on the length
     agv.train(cfg, resume=str(run / "model.pt"), quiet=True)
     rows = agv.read_metrics(run / "metrics.csv")
     for r in rows[len(old):]:   # as if planned that long: lr of the new length's schedule
