@@ -714,7 +714,7 @@ def test_gamma_i_discounts_r_i_and_gamma_r_e(heads, tmp_path, monkeypatch):
 
 def test_our_adam_is_torch_s_adam_bit_for_bit():
     """The Adam written out in the file takes the steps torch.optim.Adam (single-tensor) takes,
-    with a learning rate that changes between steps as line 4's decay does, and clips the
+    with a learning rate that changes between steps as --lr-decay's schedule does, and clips the
     gradient as torch.nn.utils.clip_grad_norm_ does (with gradients small enough to pass and
     large enough to be scaled down). On one torch thread, as train() runs: on two, torch's
     elementwise kernels split a tensor between the threads and now and then round the second
