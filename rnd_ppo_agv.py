@@ -480,12 +480,16 @@ class AGVArena:
         self.ready = True
         return self._observe(np.arange(self.num_envs)), {}
 
-    def _observe(self, idx):
-        """The 76-float observations of the copies idx (the class docstring has the layout)."""
-        state, goal = self._state()[idx], self.target_positions[idx]
+    def _observe(self, idx, state=None, headings=None, goal=None):
+        """The 76-float observations of the copies idx (the class docstring has the layout), as
+        they are now, or in a given `state` (rows of x, z, vx, vz as _state gives them),
+        `headings` and `goal` (target positions), one row per entry of idx."""
+        state = self._state()[idx] if state is None else state
+        headings = self.headings[idx] if headings is None else headings
+        goal = self.target_positions[idx] if goal is None else goal
         pos, vel = state[:, :2] - self.origins[idx], state[:, 2:]
         n, y = len(pos), np.full((len(pos), 1), HEIGHT_Y)
-        dist, kind = cast_rays(pos, self.headings[idx, None] + RAY_OFFSETS, self.scene.side / 2,
+        dist, kind = cast_rays(pos, headings[:, None] + RAY_OFFSETS, self.scene.side / 2,
                                self.shelves, goal, TARGET_RADIUS, self.scene.ray_length)
         rays = np.zeros((n, NUM_RAYS, RAY_FEATURES))
         rays[np.arange(n)[:, None], np.arange(NUM_RAYS), kind] = 1.0   # one-hot wall/target/none
@@ -508,7 +512,8 @@ class AGVArena:
                 self.space, pymunk.batch.BodyFields.FORCE, self._force_buffer)
             self.space.step(PHYSICS_DT)       # may call _on_touch
         touched = self._touched.copy()
-        vel = self.velocities
+        state = self._state()
+        vel = state[:, 2:]
         moving = (vel ** 2).sum(1) > HEADING_MIN_SPEED ** 2
         self.headings[moving] = np.arctan2(vel[moving, 1], vel[moving, 0])
         self.steps += 1
@@ -516,14 +521,24 @@ class AGVArena:
         self.returns += reward
         terminated = touched
         truncated = ~touched & (self.steps >= self.scene.max_steps)
-        obs = self._observe(np.arange(self.num_envs))
         done = terminated | truncated
-        info = {"final_obs": obs.copy(), "_final_obs": done,
-                "episode": {"r": self.returns.copy(), "l": self.steps.copy()}, "_episode": done}
-        if done.any():
-            idx = np.flatnonzero(done)
-            self._reset_copies(idx)
-            obs[idx] = self._observe(idx)
+        info = {"_final_obs": done, "_episode": done,
+                "episode": {"r": self.returns.copy(), "l": self.steps.copy()}}
+        everyone, idx = np.arange(self.num_envs), np.flatnonzero(done)
+        if len(idx) == 0:
+            obs = self._observe(everyone, state)
+            info["final_obs"] = obs.copy()
+            return obs, reward, terminated, truncated, info
+        # The finished copies restart. One ray cast sees both of their observations, the one
+        # they ended in and the first of the new episode: rays cost numpy's fixed cost per
+        # call more than their arithmetic, so two casts would cost nearly twice one.
+        ended = state, self.headings.copy(), self.target_positions.copy()
+        self._reset_copies(idx)
+        started = self._state()[idx], self.headings[idx], self.target_positions[idx]
+        both = self._observe(np.concatenate([everyone, idx]), *map(np.concatenate,
+                                                                   zip(ended, started)))
+        info["final_obs"], obs = both[:self.num_envs], both[:self.num_envs].copy()
+        obs[idx] = both[self.num_envs:]
         return obs, reward, terminated, truncated, info
 
 
@@ -692,6 +707,7 @@ class Adam:
             p.data = view   # p's numbers now live in flat: a step of flat moves p
         self.m = torch.zeros_like(self.flat)   # running mean of the gradient
         self.v = torch.zeros_like(self.flat)   # ... and of its square
+        self.g, self.denom = torch.zeros_like(self.flat), torch.zeros_like(self.flat)   # scratch
 
     def per_parameter(self, flat):
         """A flat vector such as flat, m or v as one view per parameter, in its shape."""
@@ -707,7 +723,7 @@ class Adam:
         """One step on the gradients of the last backward(), first scaled down together to a
         norm of at most max_grad_norm (PPO's gradient clipping; torch.nn.utils.clip_grad_norm_
         does the same, with the norm summed per tensor first, as here)."""
-        g = torch.cat([p.grad.reshape(-1) for p in self.params])   # the gradient, flat
+        g = torch.cat([p.grad.reshape(-1) for p in self.params], out=self.g)   # flat
         if max_grad_norm < math.inf:
             norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(p.grad)
                                                          for p in self.params]))
@@ -718,8 +734,8 @@ class Adam:
         v_correction = math.sqrt(1 - beta2 ** self.steps)
         self.m.lerp_(g, 1 - beta1)
         self.v.mul_(beta2).addcmul_(g, g, value=1 - beta2)
-        self.flat.addcdiv_(self.m, (self.v.sqrt() / v_correction).add_(self.eps),
-                           value=-step_size)
+        denom = torch.sqrt(self.v, out=self.denom).div_(v_correction).add_(self.eps)
+        self.flat.addcdiv_(self.m, denom, value=-step_size)
 
     def state_dict(self):   # the moments one tensor per parameter, as torch.optim keeps them
         return {"steps": self.steps, "lr": self.lr, "m": self.per_parameter(self.m),
@@ -1074,15 +1090,15 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
                 explained_var=explained_variance(ret.sum(-1), v.sum(-1)))
             for epoch in range(cfg.epochs):
                 kls = []
-                for mb in torch.as_tensor(rng.permutation(T * N)).split(cfg.batch_size):
-                    s_mb = data["s"][mb]
-                    mu, std = agent.gaussian(s_mb)
-                    logp_new = agent.log_prob(data["a"][mb], mu, std)
-                    adv_mb = data["adv"][mb]
+                for idx in torch.as_tensor(rng.permutation(T * N)).split(cfg.batch_size):
+                    mb = {k: x.index_select(0, idx) for k, x in data.items()}   # = x[idx], faster
+                    mu, std = agent.gaussian(mb["s"])
+                    logp_new = agent.log_prob(mb["a"], mu, std)
+                    adv_mb = mb["adv"]
                     if cfg.adv_norm:
                         adv_mb = (adv_mb - adv_mb.mean()) / (adv_mb.std() + 1e-8)
-                    policy_loss = ppo_loss(logp_new, data["logp"][mb], adv_mb, cfg.clip_eps)
-                    value_loss = 0.5 * (agent.value(s_mb) - data["ret"][mb]).pow(2).sum(-1).mean()
+                    policy_loss = ppo_loss(logp_new, mb["logp"], adv_mb, cfg.clip_eps)
+                    value_loss = 0.5 * (agent.value(mb["s"]) - mb["ret"]).pow(2).sum(-1).mean()
                     entropy = agent.entropy(std)
                     loss = (policy_loss + cfg.vf_coef * value_loss - cfg.ent_coef * entropy
                             + cfg.bound_coef * bounds_loss(mu))
@@ -1095,7 +1111,7 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
                     # metrics.csv reports the last epoch's, --explain every epoch's
                     if explain or epoch == cfg.epochs - 1:
                         with torch.inference_mode():
-                            log_ratio = logp_new.detach() - data["logp"][mb]
+                            log_ratio = logp_new.detach() - mb["logp"]
                             kls.append(((log_ratio.exp() - 1) - log_ratio).mean().item())
                 show("17-20", epoch=epoch + 1, epochs=cfg.epochs, minibatches=len(kls),
                      policy_loss=policy_loss, value_loss=value_loss, entropy=entropy, kls=kls)
@@ -1984,9 +2000,9 @@ def benchmark(cfg, train_steps=51_200):
         """Steps/s of a train() call and the seconds of each of its phases."""
         clock, rays, observe = Stopwatch(), [0.0], AGVArena._observe
 
-        def timed_observe(self, idx):   # splits the env's time into rays and physics
+        def timed_observe(self, *args):   # splits the env's time into rays and physics
             start = time.perf_counter()
-            result = observe(self, idx)
+            result = observe(self, *args)
             rays[0] += time.perf_counter() - start
             return result
         with tempfile.TemporaryDirectory() as out:

@@ -257,6 +257,30 @@ def test_maxstep_truncates_without_terminating():
     assert info["final_obs"][0, 2] < -0.5 and obs[0, 2] == 0.0   # final obs vs new start
 
 
+def test_one_ray_cast_at_a_restart_sees_what_separate_casts_see():
+    # A step in which some copies finish casts the rays of their final obs and of their new
+    # episode's first obs in one call: each row must be what observing that copy alone gives.
+    arena = agv.AGVArena("complex_dynamic", num_envs=6, seed=3)
+    arena.scene = dataclasses.replace(arena.scene, max_steps=4)
+    arena.reset()
+    before_restart, restart = {}, arena._reset_copies
+
+    def observed_then_restarted(idx):
+        before_restart.update(zip(idx, arena._observe(idx)))   # alone, just before the restart
+        restart(idx)
+    arena._reset_copies = observed_then_restarted
+    rng = np.random.default_rng(0)
+    for k in range(8):
+        before_restart.clear()
+        arena.steps[k % 3::3] = 3   # a third of the copies reach MaxStep on this step
+        obs, _, _, trunc, info = arena.step(rng.uniform(-1, 1, (6, 2)))
+        assert sorted(before_restart) == list(np.flatnonzero(trunc)) and 0 < trunc.sum() < 6
+        for i in range(6):
+            np.testing.assert_array_equal(obs[i], arena._observe(np.array([i]))[0])
+            np.testing.assert_array_equal(info["final_obs"][i],
+                                          before_restart[i] if trunc[i] else obs[i])
+
+
 def test_touch_is_detected_within_a_decision():
     # The agent passes the target tangentially: touching at a physics step in the middle of a
     # decision must count even if the decision ends with the agent already past it.
