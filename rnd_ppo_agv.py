@@ -1225,19 +1225,19 @@ class RunFiles:
 
     def extend(self, old_total):
         """A resumed run with a new total_timesteps goes on as if it had been planned that long:
-        the learning rate is the new length's schedule (so it rises where the run resumes), and
-        new snapshots are taken at 25 % ... of the new length. The old ones, taken at 25 % ...
-        of the old length, are renamed model_step<step>.pt."""
+        with --lr-decay the learning rate is the new length's schedule (so it rises where the
+        run resumes), and new snapshots are taken at 25 % ... of the new length. The old ones,
+        taken at 25 % ... of the old length, are renamed model_step<step>.pt."""
         for pct in SNAPSHOTS:
             path = snapshot_path(self.out, pct)
             if os.path.exists(path):
                 step = load_checkpoint(path)["global_step"]
                 os.replace(path, os.path.join(self.out, f"model_step{step}.pt"))
         if not self.quiet:
-            lr = learning_rate(self.cfg, self.step0)
+            lr = (f"the learning rate follows the new length's schedule "
+                  f"({learning_rate(self.cfg, self.step0):.3g} now); " if self.cfg.lr_decay else "")
             print(f"extending the run from {old_total:,} to {self.cfg.total_timesteps:,} steps: "
-                  f"the learning rate follows the new length's schedule ({lr:.3g} now); the "
-                  "snapshots of the old length are now model_step<step>.pt", flush=True)
+                  f"{lr}the snapshots of the old length are now model_step<step>.pt", flush=True)
 
     def log(self, global_step, episodes, stats):
         """One iteration done: a metrics row, maybe a progress line, checkpoints when due."""
