@@ -682,10 +682,23 @@ class ActorCritic(nn.Module):
         """Mean entropy over a batch: 0.5 log(2 pi e std^2) per force (the same in every state)."""
         return (0.5 + 0.5 * math.log(2 * math.pi) + std.log()).sum(-1).mean()
 
-    def act(self, s):
-        """Sample a ~ pi(.|s), the decision while collecting T_m (line 5)."""
-        mu, std = self.gaussian(s)
-        return mu + std * torch.randn_like(mu)
+    def sampler(self):
+        """a ~ pi_theta(.|s) as a numpy function of (s, rng), on the weights as they are now: the
+        decisions of line 5. In numpy, since a decision sees only num_envs states: for so few,
+        torch's fixed cost per call is most of the time, and each switch between torch and the
+        numpy env slows both (a decision 82 against 31 us, interleaved with the env's step). The
+        same function as gaussian()'s, rounded differently in the last bits; PPO takes the
+        log-probs of the samples from torch, in one pass after collecting."""
+        layers = [(layer.weight.detach().cpu().numpy().T, layer.bias.detach().cpu().numpy())
+                  for layer in self.actor.linears]
+        std = self.std().detach().cpu().numpy()
+
+        def sample(s, rng):
+            for weight, bias in layers[:-1]:
+                s = np.tanh(s @ weight + bias)
+            mu = s @ layers[-1][0] + layers[-1][1]
+            return mu + std * rng.standard_normal(mu.shape, dtype=np.float32)
+        return sample
 
 
 class Adam:
@@ -993,29 +1006,24 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
             s_next = np.zeros((T, N, OBS_DIM), np.float32)   # the final obs where an episode ended
             a = np.zeros((T, N, 2), np.float32)
             r_e, v_final = np.zeros((T, N)), np.zeros((T, N, H))   # v_final: V(final obs)
-            terminated, done = np.zeros((T, N), bool), np.zeros((T, N), bool)
+            terminated, truncated = np.zeros((T, N), bool), np.zeros((T, N), bool)
+            act = agent.sampler()   # pi_theta in numpy, as it is for this iteration (no step
+            # comes before line 20): the T decisions touch no torch, the rest sees T_m at once
             lap("bookkeeping")
             for t in range(T):
-                s_t = s_norm(obs)
-                with torch.inference_mode():
-                    s[t], a[t] = s_t.cpu().numpy(), agent.act(s_t).cpu().numpy()
+                s[t] = obs_rms.normalise(obs)
+                a[t] = act(s[t], rng)
                 lap("policy forward")
-                obs, r_e[t], terminated[t], truncated, info = arena.step(a[t])  # env clips a
+                obs, r_e[t], terminated[t], truncated[t], info = arena.step(a[t])  # env clips a
                 lap("env")
-                s_next[t], done[t] = info["final_obs"], terminated[t] | truncated
-                # V(final obs), where line 16 bootstraps it: at a cut by MaxStep, and with two
-                # value heads at every end (r_i's head is non-episodic)
-                ends = done[t] if H == 2 else truncated
-                if ends.any():
-                    with torch.inference_mode():
-                        v_cut = agent.value(s_norm(s_next[t, ends]))
-                    v_final[t, ends] = v_cut.cpu().numpy()
+                s_next[t] = info["final_obs"]
                 for i in np.flatnonzero(info["_episode"]):   # TRY NOT TO MODIFY: episode stats
                     episodes.append((float(info["episode"]["r"][i]), int(info["episode"]["l"][i]),
                                      bool(terminated[t, i])))
                 lap("bookkeeping")
+            done = terminated | truncated
             # log pi(a_t|s_t) and V(s_t) under the policy that acted (it has not changed since),
-            # for all of T_m in one pass: a fraction of the cost of one pass per decision
+            # in torch, the numbers Eq. (5)'s ratio is taken against, for all of T_m in one pass
             with torch.inference_mode():
                 s_all = torch.as_tensor(s.reshape(T * N, OBS_DIM), device=device)
                 mu_old, std_old = agent.gaussian(s_all)
@@ -1023,6 +1031,11 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
                                       mu_old, std_old).cpu().numpy().reshape(T, N)
                 v = agent.value(s_all).cpu().numpy().reshape(T, N, H).astype(np.float64)
                 v_last = agent.value(s_norm(obs)).cpu().numpy()
+                # V(final obs), where line 16 bootstraps it: at a cut by MaxStep, and with two
+                # value heads at every end (r_i's head is non-episodic)
+                ends = done if H == 2 else truncated
+                if ends.any():
+                    v_final[ends] = agent.value(s_norm(s_next[ends])).cpu().numpy()
             lap("policy forward")
             show("5", s=s, s_next=s_next, a=a, r_e=r_e, terminated=terminated, done=done)
 

@@ -603,13 +603,34 @@ def test_policy_samples_are_stored_unclipped_with_normal_s_log_prob():
     agent, s = agv.ActorCritic(hidden=16), torch.randn(500, agv.OBS_DIM)
     with torch.no_grad():
         agent.log_std.copy_(torch.tensor([1.0, -0.5]))   # wide noise: many samples fall
-        a = agent.act(s)                                 # outside [-1, 1]
+        a = torch.as_tensor(agent.sampler()(s.numpy(), np.random.default_rng(0)))  # off [-1, 1]
         normal = torch.distributions.Normal(agent.actor(s), agent.log_std.exp())
         mu, std = agent.gaussian(s)
         logp = agent.log_prob(a, mu, std)
     assert (a.abs() > 1).any()
     assert torch.equal(logp, normal.log_prob(a).sum(-1))   # the formulas written out are
     assert torch.equal(agent.entropy(std), normal.entropy().sum(-1).mean())   # torch's
+
+
+def test_numpy_sampler_is_the_torch_policy():
+    # Line 5 decides in numpy: the same Gaussian as gaussian()'s (to float32 rounding), on
+    # the weights as they are when the sampler is made, with the std cap applied.
+    agent, s = agv.ActorCritic(std_max=1.0), torch.randn(4000, agv.OBS_DIM)
+    with torch.no_grad():
+        agent.actor.linears[-1].weight.mul_(100)   # a mean well away from 0
+        agent.log_std.copy_(torch.tensor([0.7, -1.2]))   # the first std above the cap of 1
+        mu, std = agent.gaussian(s)
+    sample = agent.sampler()
+
+    class NoNoise:
+        def standard_normal(self, shape, dtype):
+            return np.zeros(shape, dtype)
+    np.testing.assert_allclose(sample(s.numpy(), NoNoise()), mu.numpy(), rtol=1e-5, atol=1e-5)
+    a = sample(s.numpy(), np.random.default_rng(1))
+    assert a.dtype == np.float32 and a.shape == (4000, 2)
+    z = (a - mu.numpy()) / std.numpy()   # standard normal if the std is the capped one
+    assert np.all(np.abs(z.mean(0)) < 0.05) and np.all(np.abs(z.std(0) - 1) < 0.05)
+    np.testing.assert_allclose(std[0].numpy(), [1.0, math.exp(-1.2)], rtol=1e-6)
 
 
 def test_checkpoint_holds_exactly_what_training_ended_with(tmp_path, monkeypatch):
@@ -693,7 +714,7 @@ def test_two_value_heads_end_r_e_s_return_at_a_touch_and_run_r_i_s_on(tmp_path, 
     """value_heads 2 (the RND paper's and ML-Agents' way): line 16 runs GAE once per reward
     stream. r_e's stream terminates at a touch; r_i's never does (at every episode end it is
     bootstrapped from V_i(final obs)), and Eq. (6) gets the sum of the two advantages."""
-    near = agv.Scene("near", 10.0, (-1.4, 0.0), ((0.0, 0.0),), (), 40, 10.0)   # touched often
+    near = agv.Scene("near", 10.0, (-1.05, 0.0), ((0.0, 0.0),), (), 40, 10.0)   # touched often
     monkeypatch.setitem(agv.SCENES, "near", near)
     calls, seen = [], []
     real_gae, real_loss = agv.gae, agv.ppo_loss
