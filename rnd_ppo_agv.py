@@ -1007,12 +1007,12 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
             a = np.zeros((T, N, 2), np.float32)
             r_e, v_final = np.zeros((T, N)), np.zeros((T, N, H))   # v_final: V(final obs)
             terminated, truncated = np.zeros((T, N), bool), np.zeros((T, N), bool)
-            act = agent.sampler()   # pi_theta in numpy, as it is for this iteration (no step
+            pi = agent.sampler()   # pi_theta in numpy, as it is for this iteration (no step
             # comes before line 20): the T decisions touch no torch, the rest sees T_m at once
             lap("bookkeeping")
             for t in range(T):
                 s[t] = obs_rms.normalise(obs)
-                a[t] = act(s[t], rng)
+                a[t] = pi(s[t], rng)   # a_t ~ pi_theta(.|s_t)
                 lap("policy forward")
                 obs, r_e[t], terminated[t], truncated[t], info = arena.step(a[t])  # env clips a
                 lap("env")
