@@ -329,19 +329,20 @@ def cast_rays(origins, angles, half, boxes, centres, radius, ray_length):
     (n, R): 0 = wall, 1 = target, 2 = nothing.
     """
     dx, dz = np.cos(angles), np.sin(angles)                          # (n, R)
-    # Slab method: the ray is inside a box between its last entry and its first exit.
+    # Slab method: the ray is inside a box between its last entry and its first exit. The boxes
+    # run along the first axis, not the last: numpy takes a min over a short last axis slowly.
+    box_x0, box_z0, box_x1, box_z1 = boxes.T[:, :, None, None]        # (K, 1, 1) each
     with np.errstate(divide="ignore", invalid="ignore"):
-        ix, iz = 1.0 / dx[..., None], 1.0 / dz[..., None]             # (n, R, 1)
-        tx0 = (boxes[:, 0] - origins[:, None, None, 0]) * ix          # (n, R, K)
-        tx1 = (boxes[:, 2] - origins[:, None, None, 0]) * ix
-        tz0 = (boxes[:, 1] - origins[:, None, None, 1]) * iz
-        tz1 = (boxes[:, 3] - origins[:, None, None, 1]) * iz
-    t_in = np.fmax(np.fmin(tx0, tx1), np.fmin(tz0, tz1))             # fmin/fmax skip the NaN
-    t_out = np.fmin(np.fmax(tx0, tx1), np.fmax(tz0, tz1))            # of 0 * inf (ray on a face)
-    hit = (t_in <= t_out) & (t_out >= 0)
-    t_box = np.where(hit, np.maximum(t_in, 0.0), np.inf).min(-1, initial=np.inf)  # K may be 0
-    # The walls, seen from inside: the ray leaves the square through the face it heads for.
-    with np.errstate(divide="ignore"):
+        ix, iz = 1.0 / dx, 1.0 / dz                                   # (n, R)
+        tx0 = (box_x0 - origins[:, :1]) * ix                          # (K, n, R)
+        tx1 = (box_x1 - origins[:, :1]) * ix
+        tz0 = (box_z0 - origins[:, 1:]) * iz
+        tz1 = (box_z1 - origins[:, 1:]) * iz
+        t_in = np.fmax(np.fmin(tx0, tx1), np.fmin(tz0, tz1))         # fmin/fmax skip the NaN
+        t_out = np.fmin(np.fmax(tx0, tx1), np.fmax(tz0, tz1))        # of 0 * inf (ray on a face)
+        hit = (t_in <= t_out) & (t_out >= 0)
+        t_box = np.where(hit, np.maximum(t_in, 0.0), np.inf).min(0, initial=np.inf)  # K may be 0
+        # The walls, seen from inside: the ray leaves the square through the face it heads for.
         t_box = np.fmin(t_box, np.fmin((np.copysign(half, dx) - origins[:, :1]) / dx,
                                        (np.copysign(half, dz) - origins[:, 1:]) / dz))
     # Ray-circle: |o + t d - c|^2 = r^2, nearest root t >= 0.
@@ -1186,6 +1187,8 @@ class RunFiles:
         self.metrics = os.path.join(self.out, "metrics.csv")
         self.t0, self.wall0, self.step0, self.iteration = time.perf_counter(), 0.0, 0, 0
         self.rows, self.last_good = [], None   # last_good: the last finished iteration's state
+        self.settings = dict(config=dataclasses.asdict(cfg), scene=json.loads(json.dumps(
+            dataclasses.asdict(arena.scene))))   # the scene's tuples as lists
 
     def start(self, resume, ckpt, overwrite):
         """Check, then write: a fresh run refuses a directory that holds a run (unless
@@ -1269,7 +1272,7 @@ class RunFiles:
                 f.write(metrics_line(row))
         except OSError as e:
             raise RunError(f"cannot write {self.metrics}: {e.strerror}") from None
-        self.last_good = cloned(self.checkpoint(global_step, row["wall_s"], episodes))
+        self.last_good = self.checkpoint(global_step, row["wall_s"], episodes)
         self.iteration += 1
         if self.iteration % CHECKPOINT_EVERY == 0:
             self.save(snapshot_path(self.out, 100))
@@ -1281,13 +1284,13 @@ class RunFiles:
             print(progress_line(row, self.cfg.total_timesteps), flush=True)
 
     def checkpoint(self, global_step, wall_s, episodes):
-        """model.pt's content: only tensors, numbers, strings, lists and dicts (weights_only)."""
-        ckpt = {name: part.state_dict() for name, part in self.parts.items()}
+        """model.pt's content: only tensors, numbers, strings, lists and dicts (weights_only),
+        as a copy that training will not change: the parts' tensors cloned, the rest built new
+        (the settings, which never change, once per run)."""
+        ckpt = {name: cloned(part.state_dict()) for name, part in self.parts.items()}
         ckpt.update(global_step=global_step, wall_s=wall_s, episodes=list(map(list, episodes)),
-                    config=dataclasses.asdict(self.cfg),
-                    scene=json.loads(json.dumps(dataclasses.asdict(self.arena.scene))),  # lists
                     rng=self.rng.bit_generator.state, arena_rng=self.arena.rng.bit_generator.state,
-                    torch_rng=torch.get_rng_state())
+                    torch_rng=torch.get_rng_state(), **self.settings)
         return ckpt
 
     def save(self, path):
@@ -1340,7 +1343,7 @@ class Stopwatch:
 
 
 def cloned(x):
-    """A copy of a checkpoint that training will not change: tensors cloned, containers
+    """A copy of a state_dict that training will not change: tensors cloned, containers
     rebuilt (copy.deepcopy does the same, ten times slower)."""
     if isinstance(x, dict):
         return {k: cloned(v) for k, v in x.items()}
