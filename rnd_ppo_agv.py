@@ -1568,8 +1568,9 @@ def pyplot():
     return plt
 
 
-def save_figure(fig, path, dpi=110):
-    fig.tight_layout()
+def save_figure(fig, path, dpi=110, tight=True):
+    if tight:   # margins that fit the labels, found by drawing the figure once more
+        fig.tight_layout()
     write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=dpi))
     pyplot().close(fig)
 
@@ -1584,6 +1585,9 @@ def plot_curves(rows, path, title):
     """curves.png: environment cumulative reward and episode length against steps, as the
     paper's Figs. 3, 4, 7 and 8 (means over the last 100 finished episodes)."""
     fig, (ax_r, ax_l) = pyplot().subplots(1, 2, figsize=(10, 3.6))
+    # margins fixed, not fitted: every run draws this figure, and fitting them (tight_layout)
+    # costs a third of its time
+    fig.subplots_adjust(left=0.07, right=0.985, bottom=0.14, top=0.87, wspace=0.22)
     steps = np.array([r["global_step"] for r in rows])
     for ax, key, label in ((ax_r, "return_mean", "environment cumulative reward"),
                            (ax_l, "ep_len_mean", "episode length (decisions)")):
@@ -1595,7 +1599,7 @@ def plot_curves(rows, path, title):
     ax_r.legend(loc="lower right", fontsize=8)
     fig.suptitle(f"{title}: means over the last {EPISODE_WINDOW} finished episodes "
                  f"(fewer before the first {EPISODE_WINDOW})", fontsize=10)
-    save_figure(fig, path, dpi=110)
+    save_figure(fig, path, dpi=110, tight=False)
 
 
 def draw_scene(ax, scene, target=None):
