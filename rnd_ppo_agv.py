@@ -1159,7 +1159,7 @@ METRICS = ("global_step", "wall_s", "sps", "return_mean", "ep_len_mean", "succes
            "clip_frac", "mu_abs", "std", "r_e_scale", "r_i_scale", "r_e_hat_max", "r_i_hat_max",
            "explained_var")
 SNAPSHOTS = (25, 50, 75)  # percent of training at which a copy of model.pt is kept
-CHECKPOINT_EVERY = 10     # iterations between two writes of model.pt (also at the end)
+CHECKPOINT_EVERY = 50     # iterations between two writes of model.pt (also at the end)
 
 
 class RunError(Exception):
