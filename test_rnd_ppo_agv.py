@@ -969,6 +969,31 @@ def test_a_nan_loss_stops_training_and_keeps_the_last_good_checkpoint(tmp_path, 
     assert all(torch.isfinite(p).all() for p in ckpt["agent"].values())
 
 
+
+def test_a_nan_mid_iteration_saves_the_finished_iteration_not_the_half_updated_weights(
+        tmp_path, monkeypatch):
+    # The copy of the last finished iteration must not share tensors with the live networks
+    # and optimisers: the NaN comes at iteration 2's second minibatch, after one Adam step of it.
+    finished = tmp_path / "one_iteration"
+    agv.train(tiny_config(finished, total_timesteps=64 + 128), quiet=True)
+    calls, real = {"n": 0}, agv.ppo_loss
+
+    def poisoned(*args):
+        calls["n"] += 1
+        return real(*args) * (float("nan") if calls["n"] == 8 else 1.0)   # 6 per iteration
+    monkeypatch.setattr(agv, "ppo_loss", poisoned)
+    with pytest.raises(FloatingPointError, match="policy loss is nan"):
+        agv.train(tiny_config(tmp_path / "nan", total_timesteps=10_000), quiet=True)
+    saved, reference = (torch.load(d / "model.pt", weights_only=True)
+                        for d in (tmp_path / "nan", finished))
+    assert saved["global_step"] == reference["global_step"] == 64 + 128
+    for part in ("agent", "rnd"):
+        for name, x in reference[part].items():
+            assert torch.equal(saved[part][name], x), (part, name)
+    for part in ("opt", "rnd_opt"):
+        for key in ("m", "v"):
+            assert all(map(torch.equal, saved[part][key], reference[part][key])), (part, key)
+
 def test_atomic_write_keeps_the_previous_file_on_a_crash(tmp_path):
     path = tmp_path / "f.bin"
     agv.write_atomic(path, lambda f: f.write(b"complete"))
