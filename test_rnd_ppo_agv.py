@@ -969,7 +969,6 @@ def test_a_nan_loss_stops_training_and_keeps_the_last_good_checkpoint(tmp_path, 
     assert all(torch.isfinite(p).all() for p in ckpt["agent"].values())
 
 
-
 def test_a_nan_mid_iteration_saves_the_finished_iteration_not_the_half_updated_weights(
         tmp_path, monkeypatch):
     # The copy of the last finished iteration must not share tensors with the live networks
@@ -993,6 +992,7 @@ def test_a_nan_mid_iteration_saves_the_finished_iteration_not_the_half_updated_w
     for part in ("opt", "rnd_opt"):
         for key in ("m", "v"):
             assert all(map(torch.equal, saved[part][key], reference[part][key])), (part, key)
+
 
 def test_atomic_write_keeps_the_previous_file_on_a_crash(tmp_path):
     path = tmp_path / "f.bin"
