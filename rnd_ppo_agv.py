@@ -340,8 +340,9 @@ def cast_rays(origins, angles, half, boxes, centres, radius, ray_length):
         tz1 = (box_z1 - origins[:, 1:]) * iz
         t_in = np.fmax(np.fmin(tx0, tx1), np.fmin(tz0, tz1))         # fmin/fmax skip the NaN
         t_out = np.fmin(np.fmax(tx0, tx1), np.fmax(tz0, tz1))        # of 0 * inf (ray on a face)
-        hit = (t_in <= t_out) & (t_out >= 0)
-        t_box = np.where(hit, np.maximum(t_in, 0.0), np.inf).min(0, initial=np.inf)  # K may be 0
+        t_in = np.maximum(t_in, 0.0)   # a ray that starts inside a box hits it at once
+        # a hit where the ray's stretch in the box is not empty (which also puts t_out >= 0)
+        t_box = np.where(t_in <= t_out, t_in, np.inf).min(0, initial=np.inf)   # K may be 0
         # The walls, seen from inside: the ray leaves the square through the face it heads for.
         t_box = np.fmin(t_box, np.fmin((np.copysign(half, dx) - origins[:, :1]) / dx,
                                        (np.copysign(half, dz) - origins[:, 1:]) / dz))
@@ -810,10 +811,11 @@ def gae(r, v, v_next, terminated, done, gamma, lam):
     Eq. (4) of the paper (its discount is called beta there) is the lam = 1 case:
     A_t = sum_{t' >= t} gamma^(t'-t) r_t' - V(s_t), bootstrapped at the horizon.
     """
+    delta = r + gamma * v_next * (1.0 - terminated) - v   # the TD errors, for all t at once
+    carry = gamma * lam * (1.0 - done)   # how much of A_t+1 flows back into A_t: 0 at an end
     adv, last = np.zeros_like(r), 0.0
-    for t in reversed(range(len(r))):
-        delta = r[t] + gamma * v_next[t] * (1.0 - terminated[t]) - v[t]
-        last = delta + gamma * lam * (1.0 - done[t]) * last
+    for t in reversed(range(len(r))):   # A_t = delta_t + gamma lam A_t+1, within an episode
+        last = delta[t] + carry[t] * last
         adv[t] = last
     return adv, adv + v
 
@@ -1104,8 +1106,12 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
                 explained_var=explained_variance(ret.sum(-1), v.sum(-1)))
             for epoch in range(cfg.epochs):
                 kls = []
-                for idx in torch.as_tensor(rng.permutation(T * N)).split(cfg.batch_size):
-                    mb = {k: x.index_select(0, idx) for k, x in data.items()}   # = x[idx], faster
+                # T_m shuffled once per epoch, then cut into minibatches of B: slices of the
+                # shuffled copy are views, where gathering each minibatch would copy it again
+                order = torch.as_tensor(rng.permutation(T * N))
+                shuffled = {k: x.index_select(0, order) for k, x in data.items()}   # = x[order]
+                for start in range(0, T * N, cfg.batch_size):
+                    mb = {k: x[start:start + cfg.batch_size] for k, x in shuffled.items()}
                     mu, std = agent.gaussian(mb["s"])
                     logp_new = agent.log_prob(mb["a"], mu, std)
                     adv_mb = mb["adv"]
