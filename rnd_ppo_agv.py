@@ -641,6 +641,9 @@ class MLP(nn.Sequential):
         return nn.functional.linear(x, self.linears[-1].weight, self.linears[-1].bias)
 
 
+LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
+
+
 class ActorCritic(nn.Module):
     """pi_theta(a|s): a Gaussian over the 2 forces with a state-independent log-std; V(s), with
     `heads` = 2 a value for each reward stream, V_e(s) and V_i(s), on one shared body.
@@ -662,11 +665,9 @@ class ActorCritic(nn.Module):
         return self.critic(s)
 
     def gaussian(self, s):
-        """pi_theta(.|s) as (mean, std), std expanded to the mean's shape as in
-        torch.distributions.Normal: the two functions below are its formulas written out,
-        which cost less than the object and give the same numbers, bit for bit."""
-        mu = self.actor(s)
-        return mu, self.std().expand_as(mu)
+        """pi_theta(.|s) as (mean, log std): the log std is the same in every state, one number
+        per force, and broadcasts against the means in the two formulas below."""
+        return self.actor(s), self.log_std.clamp(max=self.log_std_max)
 
     def std(self):
         """The std of each force: exp(log_std), at most std_max. A log_std pushed past the cap
@@ -674,15 +675,16 @@ class ActorCritic(nn.Module):
         return self.log_std.clamp(max=self.log_std_max).exp()
 
     @staticmethod
-    def log_prob(a, mu, std):
-        """log pi(a|s), summed over the 2 forces."""
-        return (-((a - mu) ** 2) / (2 * std ** 2) - std.log()
-                - math.log(math.sqrt(2 * math.pi))).sum(-1)
+    def log_prob(a, mu, log_std):
+        """log pi(a|s), summed over the 2 forces: log N(a; mu, std) = -((a - mu) / std)^2 / 2
+        - log std - log sqrt(2 pi), torch.distributions.Normal's formula."""
+        return (-0.5 * ((a - mu) / log_std.exp()) ** 2 - log_std - LOG_SQRT_2PI).sum(-1)
 
     @staticmethod
-    def entropy(std):
-        """Mean entropy over a batch: 0.5 log(2 pi e std^2) per force (the same in every state)."""
-        return (0.5 + 0.5 * math.log(2 * math.pi) + std.log()).sum(-1).mean()
+    def entropy(log_std):
+        """The entropy of pi(.|s), 0.5 + log sqrt(2 pi) + log std per force: the same in every
+        state, so no batch to average over."""
+        return (0.5 + LOG_SQRT_2PI + log_std).sum()
 
     def sampler(self):
         """a ~ pi_theta(.|s) as a numpy function of (s, rng), on the weights as they are now: the
@@ -736,12 +738,12 @@ class Adam:
     @torch.no_grad()
     def step(self, max_grad_norm=math.inf):
         """One step on the gradients of the last backward(), first scaled down together to a
-        norm of at most max_grad_norm (PPO's gradient clipping; torch.nn.utils.clip_grad_norm_
-        does the same, with the norm summed per tensor first, as here)."""
+        norm of at most max_grad_norm (PPO's gradient clipping, as in
+        torch.nn.utils.clip_grad_norm_, which takes the norm per tensor first and so rounds it
+        differently in the last bits)."""
         g = torch.cat([p.grad.reshape(-1) for p in self.params], out=self.g)   # flat
         if max_grad_norm < math.inf:
-            norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(p.grad)
-                                                         for p in self.params]))
+            norm = torch.linalg.vector_norm(g)   # of all the gradients together
             g.mul_((max_grad_norm / (norm + 1e-6)).clamp(max=1.0))
         beta1, beta2 = self.betas
         self.steps += 1
@@ -1029,9 +1031,9 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
             # in torch, the numbers Eq. (5)'s ratio is taken against, for all of T_m in one pass
             with torch.inference_mode():
                 s_all = torch.as_tensor(s.reshape(T * N, OBS_DIM), device=device)
-                mu_old, std_old = agent.gaussian(s_all)
+                mu_old, log_std = agent.gaussian(s_all)
                 logp = agent.log_prob(torch.as_tensor(a.reshape(T * N, 2), device=device),
-                                      mu_old, std_old).cpu().numpy().reshape(T, N)
+                                      mu_old, log_std).cpu().numpy().reshape(T, N)
                 v = agent.value(s_all).cpu().numpy().reshape(T, N, H).astype(np.float64)
                 v_last = agent.value(s_norm(obs)).cpu().numpy()
                 # V(final obs), where line 16 bootstraps it: at a cut by MaxStep, and with two
@@ -1112,14 +1114,14 @@ def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explai
                 shuffled = {k: x.index_select(0, order) for k, x in data.items()}   # = x[order]
                 for start in range(0, T * N, cfg.batch_size):
                     mb = {k: x[start:start + cfg.batch_size] for k, x in shuffled.items()}
-                    mu, std = agent.gaussian(mb["s"])
-                    logp_new = agent.log_prob(mb["a"], mu, std)
+                    mu, log_std = agent.gaussian(mb["s"])
+                    logp_new = agent.log_prob(mb["a"], mu, log_std)
                     adv_mb = mb["adv"]
                     if cfg.adv_norm:
                         adv_mb = (adv_mb - adv_mb.mean()) / (adv_mb.std() + 1e-8)
                     policy_loss = ppo_loss(logp_new, mb["logp"], adv_mb, cfg.clip_eps)
                     value_loss = 0.5 * (agent.value(mb["s"]) - mb["ret"]).pow(2).sum(-1).mean()
-                    entropy = agent.entropy(std)
+                    entropy = agent.entropy(log_std)
                     loss = (policy_loss + cfg.vf_coef * value_loss - cfg.ent_coef * entropy
                             + cfg.bound_coef * bounds_loss(mu))
                     for name, x in (("policy loss", policy_loss), ("value loss", value_loss)):

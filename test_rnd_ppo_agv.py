@@ -605,11 +605,12 @@ def test_policy_samples_are_stored_unclipped_with_normal_s_log_prob():
         agent.log_std.copy_(torch.tensor([1.0, -0.5]))   # wide noise: many samples fall
         a = torch.as_tensor(agent.sampler()(s.numpy(), np.random.default_rng(0)))  # off [-1, 1]
         normal = torch.distributions.Normal(agent.actor(s), agent.log_std.exp())
-        mu, std = agent.gaussian(s)
-        logp = agent.log_prob(a, mu, std)
+        mu, log_std = agent.gaussian(s)
+        logp = agent.log_prob(a, mu, log_std)
     assert (a.abs() > 1).any()
-    assert torch.equal(logp, normal.log_prob(a).sum(-1))   # the formulas written out are
-    assert torch.equal(agent.entropy(std), normal.entropy().sum(-1).mean())   # torch's
+    # the formulas written out are torch's, to float32 rounding
+    torch.testing.assert_close(logp, normal.log_prob(a).sum(-1), rtol=1e-6, atol=1e-5)
+    torch.testing.assert_close(agent.entropy(log_std), normal.entropy().sum(-1).mean())
 
 
 def test_numpy_sampler_is_the_torch_policy():
@@ -619,7 +620,7 @@ def test_numpy_sampler_is_the_torch_policy():
     with torch.no_grad():
         agent.actor.linears[-1].weight.mul_(100)   # a mean well away from 0
         agent.log_std.copy_(torch.tensor([0.7, -1.2]))   # the first std above the cap of 1
-        mu, std = agent.gaussian(s)
+        mu, std = agent.actor(s), agent.std()
     sample = agent.sampler()
 
     class NoNoise:
@@ -630,7 +631,7 @@ def test_numpy_sampler_is_the_torch_policy():
     assert a.dtype == np.float32 and a.shape == (4000, 2)
     z = (a - mu.numpy()) / std.numpy()   # standard normal if the std is the capped one
     assert np.all(np.abs(z.mean(0)) < 0.05) and np.all(np.abs(z.std(0) - 1) < 0.05)
-    np.testing.assert_allclose(std[0].numpy(), [1.0, math.exp(-1.2)], rtol=1e-6)
+    np.testing.assert_allclose(std.numpy(), [1.0, math.exp(-1.2)], rtol=1e-6)
 
 
 def test_checkpoint_holds_exactly_what_training_ended_with(tmp_path, monkeypatch):
@@ -759,12 +760,12 @@ def test_gamma_i_discounts_r_i_and_gamma_r_e(heads, tmp_path, monkeypatch):
 
 def test_our_adam_is_torch_s_adam_bit_for_bit():
     """The Adam written out in the file takes the steps torch.optim.Adam (single-tensor) takes,
-    with a learning rate that changes between steps as --lr-decay's schedule does, and clips the
-    gradient as torch.nn.utils.clip_grad_norm_ does (with gradients small enough to pass and
-    large enough to be scaled down). On one torch thread, as train() runs: on two, torch's
-    elementwise kernels split a tensor between the threads and now and then round the second
-    half differently from one call to the next (measured: 3 of 12 fresh processes), whichever
-    Adam makes the calls."""
+    bit for bit, with a learning rate that changes between steps as --lr-decay's schedule does;
+    and it clips the gradient as torch.nn.utils.clip_grad_norm_ does, to rounding (with
+    gradients small enough to pass and large enough to be scaled down). On one torch thread,
+    as train() runs: on two, torch's elementwise kernels split a tensor between the threads and
+    now and then round the second half differently from one call to the next (measured: 3 of 12
+    fresh processes), whichever Adam makes the calls."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -795,9 +796,13 @@ def check_adam_steps():
         ref.step()
         m, v = opt.per_parameter(opt.m), opt.per_parameter(opt.v)
         for p, q, m_p, v_p in zip(ours, theirs, m, v):   # the moments show the clipped gradient
-            assert torch.equal(p, q), step
-            assert torch.equal(m_p, ref.state[q]["exp_avg"]), step
-            assert torch.equal(v_p, ref.state[q]["exp_avg_sq"]), step
+            if max_norm == math.inf:   # torch's steps, bit for bit
+                assert torch.equal(p, q) and torch.equal(m_p, ref.state[q]["exp_avg"]) and \
+                    torch.equal(v_p, ref.state[q]["exp_avg_sq"]), step
+            else:   # clipped: our norm is of the flat gradient, torch's summed per tensor first
+                for x, y in ((p, q), (m_p, ref.state[q]["exp_avg"]),
+                             (v_p, ref.state[q]["exp_avg_sq"])):
+                    torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-8, msg=f"step {step}")
     assert 0 < clipped < 25   # both cases met: scaled down, and passed unchanged
     # the parameters live in one flat vector: a step of it is a step of each of them
     assert all(p.data_ptr() == view.data_ptr() for p, view in
@@ -825,8 +830,8 @@ def test_std_max_caps_the_policy_noise_and_the_entropy_bonus_cannot_pass_it():
         with torch.no_grad():
             agent.log_std.copy_(torch.tensor([-0.5, 0.5]))   # std 0.61 and 1.65
         agent.entropy(agent.gaussian(s)[1]).backward()
-    np.testing.assert_allclose(free.gaussian(s)[1][0].detach(), np.exp([-0.5, 0.5]), rtol=1e-6)
-    np.testing.assert_allclose(capped.gaussian(s)[1][0].detach(), [np.exp(-0.5), 1.0], rtol=1e-6)
+    np.testing.assert_allclose(free.std().detach(), np.exp([-0.5, 0.5]), rtol=1e-6)
+    np.testing.assert_allclose(capped.std().detach(), [np.exp(-0.5), 1.0], rtol=1e-6)
     np.testing.assert_allclose(free.log_std.grad, [1.0, 1.0])   # d entropy / d log_std
     np.testing.assert_allclose(capped.log_std.grad, [1.0, 0.0])  # nothing pushes past the cap
 
