@@ -758,7 +758,7 @@ def test_gamma_i_discounts_r_i_and_gamma_r_e(heads, tmp_path, monkeypatch):
     assert gammas == ([0.999] if heads == 1 else [0.999, 0.9])
 
 
-def test_our_adam_is_torch_s_adam_bit_for_bit():
+def test_our_adam_takes_torch_s_steps_bit_for_bit_and_clips_as_torch_does():
     """The Adam written out in the file takes the steps torch.optim.Adam (single-tensor) takes,
     bit for bit, with a learning rate that changes between steps as --lr-decay's schedule does;
     and it clips the gradient as torch.nn.utils.clip_grad_norm_ does, to rounding (with
