@@ -667,12 +667,16 @@ class ActorCritic(nn.Module):
     def gaussian(self, s):
         """pi_theta(.|s) as (mean, log std): the log std is the same in every state, one number
         per force, and broadcasts against the means in the two formulas below."""
-        return self.actor(s), self.log_std.clamp(max=self.log_std_max)
+        return self.actor(s), self.capped_log_std()
+
+    def capped_log_std(self):
+        """log_std, at most log(std_max). A log_std pushed past the cap gets no gradient through
+        the clamp, so the std stays at the cap from then on."""
+        return self.log_std.clamp(max=self.log_std_max)
 
     def std(self):
-        """The std of each force: exp(log_std), at most std_max. A log_std pushed past the cap
-        gets no gradient through the clamp, so the std stays at the cap from then on."""
-        return self.log_std.clamp(max=self.log_std_max).exp()
+        """The std of each force: exp(log_std), at most std_max."""
+        return self.capped_log_std().exp()
 
     @staticmethod
     def log_prob(a, mu, log_std):
