@@ -4,21 +4,19 @@ Re-creates "Random Network Distillation Based Deep Reinforcement Learning for AG
 Planning" (Yin, Su, Lin, Zhen, Festl, Watzenig; arXiv 2404.12594). The paper used Unity and
 ML-Agents; this file replaces them with pymunk (2-D physics), numpy (ray sensors) and torch.
 
-Reading order (search for a section's title):
-  Config                 every setting of a run, each also a command-line flag
-  Section II             the arena: Scene, SCENES and the shelves, pymunk physics, Eq. (2)
-                         reward (r_e), the 76-float observation, cast_rays, AGVArena
-  Section III            RunningMeanStd and RewardNormaliser, ActorCritic (pi_theta, V), Adam,
-                         RND (f, f_hat, Eq. (3) r_i), gae (Eq. (4) generalised), ppo_loss
-                         (Eqs. 5-6)
-  Algorithm 1            train(): lines 1-20 of the pseudocode, each block marked "Line k"
-  Run files              RunFiles: config.json, metrics.csv, model.pt, resume, Ctrl-C, and
-                         what the program does about each fault (RunError, Interrupted)
-  Evaluation and figures evaluate(), novelty(), the paper's Figs. 1 and 3-8, episode.gif
-  The study              --compare: PPO against RND-PPO over seeds, results table
-  Benchmark              --benchmark
-  Explain                --explain: one iteration, what each pseudocode line produced
-  Command line           main(); `python rnd_ppo_agv.py --help` lists every flag and example
+Read from the top to the end of train(); each part is the paper's, in its order:
+  Config          every setting of a run, each also a command-line flag
+  Section II      the arena: Scene and SCENES, cast_rays, AGVArena (Eq. 2's reward r_e, the
+                  76-float observation)
+  Section III     RunningMeanStd and RewardNormaliser, ActorCritic (pi_theta, V), RND (f, f_hat,
+                  Eq. 3's r_i), gae (Eq. 4 generalised), ppo_loss (Eqs. 5-6), total_loss
+  Algorithm 1     collect (line 5), train_predictor (lines 7-12), ppo_update (lines 17-20) and
+                  train(): lines 1-20 of the pseudocode, each block marked "Line k"
+What follows train() serves other purposes, each part pointed to where it is used:
+  Speed           the same numbers, faster: a flat-vector Adam, the numpy policy, ...
+  Input checks    validate(), the scene checks and the flood fill that finds unreachable targets
+  Run files       run(): config.json, metrics.csv, model.pt, resume, signals, the progress line
+  Evaluation and figures, the study (--compare), --benchmark, --explain, the command line
 
 Run:  python rnd_ppo_agv.py --scene simple_static      (trains RND-PPO; --algo ppo: baseline)
 """
@@ -54,91 +52,70 @@ from torch import nn
 # Config
 # =============================================================================================
 
-def _setting(default, help):
-    return dataclasses.field(default=default, metadata={"help": help})
+def _setting(default, help, group="Algorithm 1's hyper-parameters"):
+    return dataclasses.field(default=default, metadata={"help": help, "group": group})
+
+
+COMMON, RESEARCH = "common settings", "research switches (beyond the paper; README: the defaults)"
+# The two settings that each algorithm does best with at its own value (README: how the
+# defaults were chosen). Config fills them in from here when they are not given.
+ALGO_DEFAULTS = {"gamma": {"rnd_ppo": 0.999, "ppo": 0.99},   # RND-PPO's r_e looks far ahead
+                 "std_max": {"rnd_ppo": 1.0, "ppo": 0.0}}    # PPO explores by noise alone
 
 
 @dataclasses.dataclass
 class Config:
-    """Every setting of a run. Each field is also a command-line flag (num_envs -> --num-envs)."""
-    scene: str = _setting("simple_static", "warehouse layout, a name in SCENES")
+    """Every setting of a run. Each field is also a command-line flag (num_envs -> --num-envs).
+    gamma and std_max, when not given, are the algorithm's own (ALGO_DEFAULTS); build a new
+    Config to change the algorithm, since dataclasses.replace keeps the filled-in values."""
+    scene: str = _setting("simple_static", "warehouse layout, a name in SCENES", COMMON)
     algo: str = _setting("rnd_ppo", "rnd_ppo, or ppo: the same loop with beta = 0 and no "
-                         "predictor training (the paper's baseline)")
-    seed: int = _setting(1, "seeds torch, numpy and the arena; the same seed repeats a run")
-    total_timesteps: int = _setting(300_000, "training length in decisions summed over all envs "
-                                    "(ML-Agents' Step, the paper's x-axis)")
-    num_envs: int = _setting(16, "arena copies stepped together; T_m holds num_envs x num_steps "
-                             "decisions")
-    num_steps: int = _setting(64, "decisions per env per iteration (ML-Agents' time horizon): "
-                              "longer sees further before bootstrapping, updates less often")
-    device: str = _setting("auto", "auto, cpu or cuda (auto takes cuda when there is one)")
-    out: str = _setting("", "run directory (default runs/<scene>__<algo>__s<seed>)")
-    # Algorithm 1's inputs and the PPO/RND hyper-parameters
-    alpha: float = _setting(1.0, "alpha, weight of the extrinsic reward r_e_hat (line 15; r_e "
-                            "itself unless --norm-r-e)")
-    beta: float = _setting(2.0, "beta, weight of the normalised intrinsic reward r_i (line 15): "
-                           "higher explores more, lower exploits sooner (README: the sweep)")
-    n_pre: int = _setting(4, "N_pre, predictor optimisation steps per iteration (lines 7-12): "
-                          "more makes visited states stop being novel sooner")
-    epochs: int = _setting(3, "E, passes of PPO over T_m per iteration (line 17)")
-    batch_size: int = _setting(256, "B, minibatch size of the PPO and predictor updates")
-    clip_eps: float = _setting(0.2, "epsilon of Eq. (6): how far one update may move the ratio")
-    gamma: float = _setting(-1.0, "discount of r_e (with --value-heads 1, of the one critic's "
-                            "r): how far ahead rewards count; -1: each algorithm's own, from the "
-                            "sweep: 0.999 for rnd_ppo, the RND paper's, 0.99 for ppo (GAMMA; "
-                            "README: the eighth sweep round)")
-    gamma_i: float = _setting(0.99, "discount of r_i: line 13's discounted return and, with "
-                              "--value-heads 2, r_i's own GAE (the RND paper: 0.99 for r_i)")
-    gae_lambda: float = _setting(0.95, "GAE lambda (Eq. (4) is lambda = 1): lower trades variance "
-                                 "for bias")
-    lr: float = _setting(3e-4, "Adam learning rate of policy and critic (see --lr-decay)")
-    lr_decay: bool = _setting(False, "decay --lr linearly to 0 over total_timesteps (CleanRL's "
-                              "and ML-Agents' way). Off: --lr throughout (the RND paper's and "
-                              "SB3's), so that a run still finding a target late can still "
-                              "learn it (README: the ninth sweep round)")
-    rnd_lr: float = _setting(1e-3, "Adam learning rate of the RND predictor f_hat: higher makes "
-                             "visited places lose their novelty sooner (ML-Agents uses 1e-4)")
-    ent_coef: float = _setting(0.01, "entropy bonus: keeps the policy's noise from collapsing "
-                               "too early (ML-Agents: 5e-3; README: the sweep)")
-    vf_coef: float = _setting(0.5, "weight of the critic's squared error in the loss")
+                         "predictor", COMMON)
+    seed: int = _setting(1, "seeds torch, numpy and the arena", COMMON)
+    total_timesteps: int = _setting(300_000, "training length in decisions, summed over envs",
+                                    COMMON)
+    out: str = _setting("", "run directory", COMMON)
+    device: str = _setting("auto", "auto, cpu or cuda", COMMON)
+    torch_threads: int = _setting(1, "torch CPU threads (small MLPs run fastest on 1)", COMMON)
+    num_envs: int = _setting(16, "arena copies stepped together (N)")
+    num_steps: int = _setting(64, "decisions per env per iteration (T): T_m holds N x T")
+    alpha: float = _setting(1.0, "alpha, the weight of r_e_hat (line 15)")
+    beta: float = _setting(2.0, "beta, the weight of r_i_hat (line 15)")
+    n_pre: int = _setting(4, "N_pre, predictor steps per iteration (lines 7-12)")
+    epochs: int = _setting(3, "E, PPO epochs over T_m per iteration (line 17)")
+    batch_size: int = _setting(256, "B, the minibatch size of PPO and the predictor")
+    clip_eps: float = _setting(0.2, "epsilon of Eq. (6)")
+    gamma: float = _setting(None, "discount of r_e (of r with one value head)")
+    gamma_i: float = _setting(0.99, "discount of r_i (line 13, and r_i's value head)")
+    gae_lambda: float = _setting(0.95, "GAE lambda (Eq. 4 is lambda = 1)")
+    lr: float = _setting(3e-4, "Adam step size of policy and critic (line 20)")
+    rnd_lr: float = _setting(1e-3, "Adam step size of the predictor f_hat (line 12)")
+    ent_coef: float = _setting(0.01, "weight of the entropy bonus (line 20)")
+    vf_coef: float = _setting(0.5, "weight of the critic's squared error (line 20)")
     max_grad_norm: float = _setting(0.5, "gradient norm clip of each PPO step")
-    norm_r_e: bool = _setting(False, "line 14 as the paper writes it: divide r_e by the running "
-                              "std of its discounted return. Off (ML-Agents' way): that std "
-                              "shrinks until the first success, whose +5 then arrives hundreds "
-                              "of times larger (README: how a run fails)")
-    adv_norm: bool = _setting(False, "normalise each minibatch's advantages to mean 0, std 1 "
-                              "(CleanRL, SB3). Off: before the first reward they are noise, and "
-                              "noise scaled up walks the policy's mean out of the action box")
-    bound_coef: float = _setting(0.5, "weight of a penalty on the policy's mean beyond [-1, 1], "
-                                 "where the env clips: beyond it, exploring noise changes "
-                                 "nothing")
-    std_max: float = _setting(-1.0, "largest std of the policy's Gaussian; 0: no cap; -1: each "
-                              "algorithm's own, from the sweep: 1 for rnd_ppo, no cap for ppo "
-                              "(STD_MAX; README: the sweep)")
-    r_i_window: int = _setting(10240, "line 13 over about the last N discounted returns, so "
-                               "that the scale follows r_i down and the curiosity does not fade "
-                               "away; 0: over all of the run (the RND paper's). With one value "
-                               "head a window keeps solved runs wandering (README: the fourth, "
-                               "fifth and eighth sweep rounds)")
-    value_heads: int = _setting(2, "2: a value head per reward (the RND paper's and ML-Agents' "
-                                "way), r_i's return going on past the episode's end, so that "
-                                "reaching the target does not cost the curiosity still to come; "
-                                "1: one critic V for r = alpha r_e_hat + beta r_i_hat (the "
-                                "paper's text; README: the fifth and eighth sweep rounds). PPO "
-                                "has one reward, so one head")
-    hidden: int = _setting(128, "units per hidden layer of policy and critic (ML-Agents: 128)")
-    layers: int = _setting(2, "hidden layers of policy and critic (ML-Agents: 2)")
+    hidden: int = _setting(128, "units per hidden layer of policy and critic")
+    layers: int = _setting(2, "hidden layers of policy and critic")
     rnd_hidden: int = _setting(64, "units per hidden layer of f and f_hat")
-    rnd_k: int = _setting(64, "k, output size of f and f_hat (Eq. (3) compares R^k vectors)")
-    rnd_input: str = _setting("all", "what f and f_hat see: all (the observation, the paper's) "
-                              "or position (the AGV's and the target's x, z: RND_INPUTS; README: "
-                              "the third sweep round)")
-    warmup_steps: int = _setting(2048, "random-policy decisions that warm up the observation "
-                                 "normaliser before iteration 1 (counted as steps)")
-    torch_threads: int = _setting(1, "torch CPU threads; small MLPs run fastest on 1. With more, "
-                                  "torch may split a tensor between threads and round it "
-                                  "differently from one call to the next (measured on Adam's "
-                                  "steps), so a seed need not repeat bit for bit")
+    rnd_k: int = _setting(64, "k, the output size of f and f_hat (Eq. 3)")
+    warmup_steps: int = _setting(2048, "random decisions that warm up the observation "
+                                 "normaliser")
+    value_heads: int = _setting(2, "2: a value head per reward (RND's way); 1: one critic "
+                                "for r (the paper's text); ppo has 1", RESEARCH)
+    std_max: float = _setting(None, "cap on the policy's std, 0: none", RESEARCH)
+    bound_coef: float = _setting(0.5, "weight of a penalty on the policy's mean outside "
+                                 "[-1, 1]", RESEARCH)
+    r_i_window: int = _setting(10240, "line 13's statistics over about the last N returns; "
+                               "0: all", RESEARCH)
+    norm_r_e: bool = _setting(False, "line 14 as the paper writes it: r_e divided by its "
+                              "return's std", RESEARCH)
+    adv_norm: bool = _setting(False, "normalise each minibatch's advantages", RESEARCH)
+    lr_decay: bool = _setting(False, "decay the step size linearly to 0", RESEARCH)
+    rnd_input: str = _setting("all", "what f and f_hat see: all, or position", RESEARCH)
+
+    def __post_init__(self):
+        for name, own in ALGO_DEFAULTS.items():
+            if getattr(self, name) is None:
+                setattr(self, name, own.get(self.algo, own["rnd_ppo"]))
 
 # =============================================================================================
 # Section II -- the AGV path-planning arena
@@ -190,6 +167,7 @@ class Scene:
     max_steps  -- MaxStep: decisions before an episode is truncated; also sets Eq. (2)'s
                   per-step penalty -1/MaxStep
     ray_length -- length of every ray in metres; a ray that hits nothing reads distance 1
+    AGVArena and run() refuse a scene whose sizes and places make no sense (check_scene).
     """
     name: str
     side: float
@@ -199,32 +177,7 @@ class Scene:
     max_steps: int
     ray_length: float
 
-    def __post_init__(self):
-        half = self.side / 2
-        try:
-            finite = np.isfinite(np.array([self.side, self.ray_length, *self.start, *np.ravel(
-                self.targets), *np.ravel(self.shelves)], dtype=float)).all()
-        except (TypeError, ValueError):   # not numbers at all
-            finite = False
-        if not finite:
-            raise ValueError(f"scene {self.name!r}: sizes and coordinates must be finite "
-                             "numbers (no NaN or inf)")
-        if not isinstance(self.max_steps, int) or isinstance(self.max_steps, bool):
-            raise ValueError(f"scene {self.name!r}: max_steps must be an integer, got "
-                             f"{self.max_steps!r}")
-        if self.side <= 0 or self.max_steps <= 0 or self.ray_length <= 0 or not self.targets:
-            raise ValueError(f"scene {self.name!r}: side, max_steps and ray_length must be "
-                             "positive and there must be at least one target spot")
-        for x0, z0, x1, z1 in self.shelves:
-            if not (-half <= x0 < x1 <= half and -half <= z0 < z1 <= half):
-                raise ValueError(f"scene {self.name!r}: shelf {(x0, z0, x1, z1)} must have "
-                                 f"x_min < x_max, z_min < z_max and lie inside +-{half}")
-        for what, (x, z), r in [("start", self.start, AGV_RADIUS)] + \
-                [("target", t, TARGET_RADIUS) for t in self.targets]:
-            if abs(x) > half - r or abs(z) > half - r:
-                raise ValueError(f"scene {self.name!r}: {what} {(x, z)} is not inside the walls")
-            if any(box_distance((x, z), s) < r for s in self.shelves):
-                raise ValueError(f"scene {self.name!r}: {what} {(x, z)} overlaps a shelf")
+
 
     @property
     def boxes(self):
@@ -233,55 +186,6 @@ class Scene:
         walls = ((-h - w, -h - w, h + w, -h), (-h - w, h, h + w, h + w),
                  (-h - w, -h, -h, h), (h, -h, h + w, h))
         return walls + tuple(self.shelves)
-
-
-@functools.lru_cache(maxsize=None)   # once per layout: an arena is built many times
-def warn_if_unreachable(scene):
-    """A warning for every target that the AGV cannot touch from the start (a flood fill over
-    cells of 10 cm, coarser in arenas over 20 m so that it stays quick: side / 200)."""
-    for target in scene.targets:
-        if not can_touch(scene, target, res=max(0.1, scene.side / 200)):
-            warnings.warn(f"scene {scene.name!r}: the AGV cannot reach target {target} from "
-                          "the start: the shelves leave no way wide enough", stacklevel=3)
-
-
-def can_touch(scene, target, res=0.1):
-    """Whether the AGV's centre can get within touching distance of `target` from the start."""
-    reach, (x, z) = reachable_cells(scene, res)
-    return bool((reach & (np.hypot(x - target[0], z - target[1])
-                          <= AGV_RADIUS + TARGET_RADIUS)).any())
-
-
-def reachable_cells(scene, res=0.1):
-    """Where the AGV's centre can get to from the start: a flood fill over a grid of cells of
-    side `res` whose centres keep the AGV (and its contact skin) clear of every box.
-    Returns (reach, centres): a boolean grid, and the cell centres as (2, n, n) x and z."""
-    h = scene.side / 2
-    c = np.arange(-h + res / 2, h, res)
-    x, z = np.meshgrid(c, c, indexing="ij")
-    free = np.ones_like(x, dtype=bool)
-    for x0, z0, x1, z1 in scene.boxes:
-        dx, dz = np.maximum(np.maximum(x0 - x, 0), x - x1), np.maximum(np.maximum(z0 - z, 0), z - z1)
-        free &= np.hypot(dx, dz) > AGV_RADIUS + CONTACT_SKIN
-    reach = np.zeros_like(free)
-    reach[tuple(np.minimum(((np.array(scene.start) + h) / res).astype(int), len(c) - 1))] = True
-    while True:   # grow by one cell in the four directions, until nothing new is reached
-        grown = reach.copy()
-        grown[1:] |= reach[:-1]
-        grown[:-1] |= reach[1:]
-        grown[:, 1:] |= reach[:, :-1]
-        grown[:, :-1] |= reach[:, 1:]
-        grown &= free
-        if (grown == reach).all():
-            return reach, np.stack([x, z])
-        reach = grown
-
-
-def box_distance(point, box):
-    """Euclidean distance from a point (x, z) to an axis-aligned box (0 inside it)."""
-    dx = max(box[0] - point[0], 0.0, point[0] - box[2])
-    dz = max(box[1] - point[1], 0.0, point[1] - box[3])
-    return math.hypot(dx, dz)
 
 
 # Start, target spots and MaxStep are the paper's (Section IV-B, IV-C). The paper gives no
@@ -391,7 +295,7 @@ class AGVArena:
     def __init__(self, scene, num_envs=1, seed=None):
         if int(num_envs) != num_envs or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
-        self.scene = get_scene(scene)
+        self.scene = check_scene(get_scene(scene))   # after train(), as is the flood fill
         warn_if_unreachable(self.scene)
         self.num_envs = n = int(num_envs)
         self.shelves = np.array(self.scene.shelves, dtype=np.float64).reshape(-1, 4)
@@ -526,27 +430,21 @@ class AGVArena:
         done = terminated | truncated
         info = {"_final_obs": done, "_episode": done,
                 "episode": {"r": self.returns.copy(), "l": self.steps.copy()}}
-        everyone, idx = np.arange(self.num_envs), np.flatnonzero(done)
+        idx = np.flatnonzero(done)
         if len(idx) == 0:
-            obs = self._observe(everyone, state)
+            obs = self._observe(np.arange(self.num_envs), state)
             info["final_obs"] = obs.copy()
-            return obs, reward, terminated, truncated, info
-        # The finished copies restart. One ray cast sees both of their observations, the one
-        # they ended in and the first of the new episode: rays cost numpy's fixed cost per
-        # call more than their arithmetic, so two casts would cost nearly twice one.
-        ended = state, self.headings.copy(), self.target_positions.copy()
-        self._reset_copies(idx)
-        started = self._state()[idx], self.headings[idx], self.target_positions[idx]
-        both = self._observe(np.concatenate([everyone, idx]), *map(np.concatenate,
-                                                                   zip(ended, started)))
-        info["final_obs"], obs = both[:self.num_envs], both[:self.num_envs].copy()
-        obs[idx] = both[self.num_envs:]
+        else:   # the finished copies restart: the obs they ended in, then their new first obs
+            info["final_obs"], obs = observe_restarts(self, idx, state)   # after train()
         return obs, reward, terminated, truncated, info
 
 
 # =============================================================================================
 # Section III -- RND (Eq. 3) and PPO (Eqs. 4-6)
 # =============================================================================================
+# Names: a normaliser object ends in _norm (obs_norm, r_e_norm, r_i_norm), its .normalise(x)
+# gives x normalised, and a normalised array ends in _hat, as the paper's r_e_hat and r_i_hat
+# (s_hat: normalised observations). f_hat, the predictor, keeps the paper's name.
 
 OBS_CLIP = 5.0   # normalised observations are clipped to [-5, 5], as in the RND paper
 
@@ -574,16 +472,6 @@ class RunningMeanStd:
             self._std = np.sqrt(self.var + 1e-8)
         return np.clip((x - self.mean) / self._std, -clip, clip).astype(np.float32)
 
-    def state_dict(self):
-        return {"mean": torch.as_tensor(self.mean), "var": torch.as_tensor(self.var),
-                "count": float(self.count)}
-
-    def load_state_dict(self, state):
-        if state["mean"].shape != self.mean.shape:
-            raise ValueError(f"shape {tuple(state['mean'].shape)}, not {self.mean.shape}")
-        self.mean, self.var = state["mean"].numpy(), state["var"].numpy()
-        self.count, self._std = state["count"], None
-
 
 class RewardNormaliser:
     """Divides a reward stream by the running std of its discounted return (lines 13-14).
@@ -596,13 +484,15 @@ class RewardNormaliser:
     def __init__(self, num_envs, gamma, window=math.inf):
         self.ret, self.gamma, self.rms = np.zeros(num_envs), gamma, RunningMeanStd(window=window)
 
-    def __call__(self, rewards):
-        """rewards (T, num_envs) in time order -> normalised rewards, same shape."""
+    def update(self, rewards):
+        """rewards (T, num_envs) in time order: the discounted sums go on, their std follows."""
         returns = np.empty_like(rewards)
         for t, r in enumerate(rewards):
             self.ret = self.gamma * self.ret + r
             returns[t] = self.ret
         self.rms.update(returns)
+
+    def normalise(self, rewards):
         return rewards / self.scale
 
     @property
@@ -611,18 +501,10 @@ class RewardNormaliser:
         so that a float32 r_i is divided in float64, too)."""
         return np.sqrt(self.rms.var + 1e-8)
 
-    def state_dict(self):
-        return {"ret": torch.as_tensor(self.ret), "rms": self.rms.state_dict()}
-
-    def load_state_dict(self, state):
-        self.ret = state["ret"].numpy()
-        self.rms.load_state_dict(state["rms"])
-
 
 class MLP(nn.Sequential):
     """Linear layers with orthogonal init (the PPO implementation details) and `act` between.
-    Its forward calls torch's functions directly: the same numbers as nn.Sequential's, without
-    the per-module call machinery that costs more than these small layers themselves."""
+    (Its forward is nn.Sequential's, called faster: mlp_forward after train().)"""
 
     def __init__(self, sizes, act=nn.Tanh, out_gain=1.0):
         layers = []
@@ -635,11 +517,6 @@ class MLP(nn.Sequential):
         super().__init__(*layers)
         self.linears, self.acts = layers[::2], layers[1::2]   # lists: not registered again
 
-    def forward(self, x):
-        for layer, act in zip(self.linears, self.acts):   # every layer but the last
-            x = act.forward(nn.functional.linear(x, layer.weight, layer.bias))
-        return nn.functional.linear(x, self.linears[-1].weight, self.linears[-1].bias)
-
 
 LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
 
@@ -650,7 +527,7 @@ class ActorCritic(nn.Module):
 
     The env receives the sample clipped to [-1, 1]; PPO stores the unclipped sample and its
     log-prob, so Eq. (5)'s ratio compares probabilities of the same action. `std_max` > 0 caps
-    the std (STD_MAX says why RND-PPO gets a cap and PPO none).
+    the std: noise wider than the action box is mostly clipped away by the env.
     """
 
     def __init__(self, hidden=128, layers=2, std_max=0.0, heads=1):
@@ -659,6 +536,7 @@ class ActorCritic(nn.Module):
         self.critic = MLP([OBS_DIM] + [hidden] * layers + [heads], out_gain=1.0)
         self.log_std = nn.Parameter(torch.zeros(2))
         self.log_std_max = math.log(std_max) if std_max > 0 else math.inf
+        self.heads = heads
 
     def value(self, s):
         """V(s), one column per value head: (..., heads)."""
@@ -689,90 +567,6 @@ class ActorCritic(nn.Module):
         """The entropy of pi(.|s), 0.5 + log sqrt(2 pi) + log std per force: the same in every
         state, so no batch to average over."""
         return (0.5 + LOG_SQRT_2PI + log_std).sum()
-
-    def sampler(self):
-        """a ~ pi_theta(.|s) as a numpy function of (s, rng), on the weights as they are now: the
-        decisions of line 5. In numpy, since a decision sees only num_envs states: for so few,
-        torch's fixed cost per call is most of the time, and each switch between torch and the
-        numpy env slows both (a decision 82 against 31 us, interleaved with the env's step). The
-        same function as gaussian()'s, rounded differently in the last bits; PPO takes the
-        log-probs of the samples from torch, in one pass after collecting."""
-        layers = [(layer.weight.detach().cpu().numpy().T, layer.bias.detach().cpu().numpy())
-                  for layer in self.actor.linears]
-        std = self.std().detach().cpu().numpy()
-
-        def sample(s, rng):
-            for weight, bias in layers[:-1]:
-                s = np.tanh(s @ weight + bias)
-            mu = s @ layers[-1][0] + layers[-1][1]
-            return mu + std * rng.standard_normal(mu.shape, dtype=np.float32)
-        return sample
-
-
-class Adam:
-    """Adam (Kingma and Ba, 2015), the optimiser of lines 12 and 20, written out step by step as
-    torch.optim.Adam computes it (its single-tensor path: on one torch thread, the same numbers
-    bit for bit). Why not torch's own: creating a first torch.optim optimiser imports
-    torch._dynamo, 0.8 s of start-up, a twentieth of the headline run.
-
-    The parameters are gathered into one flat vector, `flat`, and each becomes a view into it,
-    so that a step is five tensor operations on all the numbers at once instead of five per
-    weight and bias: on networks this small each operation's fixed cost, not its arithmetic, is
-    what a step spends (the same numbers: each number gets the same arithmetic)."""
-
-    def __init__(self, params, lr, betas=(0.9, 0.999), eps=1e-8):
-        self.params, self.lr, self.betas, self.eps, self.steps = list(params), lr, betas, eps, 0
-        with torch.no_grad():
-            self.flat = torch.cat([p.reshape(-1) for p in self.params])
-        for p, view in zip(self.params, self.per_parameter(self.flat)):
-            p.data = view   # p's numbers now live in flat: a step of flat moves p
-        self.m = torch.zeros_like(self.flat)   # running mean of the gradient
-        self.v = torch.zeros_like(self.flat)   # ... and of its square
-        self.g, self.denom = torch.zeros_like(self.flat), torch.zeros_like(self.flat)   # scratch
-
-    def per_parameter(self, flat):
-        """A flat vector such as flat, m or v as one view per parameter, in its shape."""
-        return [x.view_as(p) for x, p in
-                zip(flat.split([p.numel() for p in self.params]), self.params)]
-
-    def zero_grad(self):
-        for p in self.params:
-            p.grad = None
-
-    @torch.no_grad()
-    def step(self, max_grad_norm=math.inf):
-        """One step on the gradients of the last backward(), first scaled down together to a
-        norm of at most max_grad_norm (PPO's gradient clipping, as in
-        torch.nn.utils.clip_grad_norm_, which takes the norm per tensor first and so rounds it
-        differently in the last bits)."""
-        g = torch.cat([p.grad.reshape(-1) for p in self.params], out=self.g)   # flat
-        if max_grad_norm < math.inf:
-            norm = torch.linalg.vector_norm(g)   # of all the gradients together
-            g.mul_((max_grad_norm / (norm + 1e-6)).clamp(max=1.0))
-        beta1, beta2 = self.betas
-        self.steps += 1
-        step_size = self.lr / (1 - beta1 ** self.steps)   # the bias corrections of m and v
-        v_correction = math.sqrt(1 - beta2 ** self.steps)
-        self.m.lerp_(g, 1 - beta1)
-        self.v.mul_(beta2).addcmul_(g, g, value=1 - beta2)
-        denom = torch.sqrt(self.v, out=self.denom).div_(v_correction).add_(self.eps)
-        self.flat.addcdiv_(self.m, denom, value=-step_size)
-
-    def state_dict(self):   # the moments one tensor per parameter, as torch.optim keeps them
-        return {"steps": self.steps, "lr": self.lr, "m": self.per_parameter(self.m),
-                "v": self.per_parameter(self.v)}
-
-    def load_state_dict(self, state):
-        if "m" not in state:   # torch.optim.Adam's, in a model.pt from before this class
-            raise ValueError("its optimiser state is not this file's Adam (a model.pt saved "
-                             "before commit bff2ceb, by torch.optim.Adam?)")
-        for mine, saved in ((self.m, state["m"]), (self.v, state["v"])):
-            mine = self.per_parameter(mine)
-            if [x.shape for x in mine] != [x.shape for x in saved]:
-                raise ValueError("its moments have other shapes than the parameters")
-            for x, y in zip(mine, saved):
-                x.copy_(y)
-        self.steps, self.lr = state["steps"], state["lr"]
 
 
 # The observation columns RND's networks see (Config.rnd_input). "all" is the paper's: the whole
@@ -826,10 +620,10 @@ def gae(r, v, v_next, terminated, done, gamma, lam):
     return adv, adv + v
 
 
-def explained_variance(ret, v):
-    """1 - Var(returns - V) / Var(returns): 1 for a perfect critic, 0 for one no better than
-    the mean, negative for a worse one."""
-    return float(1 - np.var(ret - v) / max(np.var(ret), 1e-12))
+def ppo_loss(logp, logp_old, adv, clip_eps):
+    """Negative of Eq. (6): L = E[min(ratio A, clip(ratio, 1-eps, 1+eps) A)], ratio = Eq. (5)."""
+    ratio = (logp - logp_old).exp()                                   # Eq. (5)
+    return -torch.min(ratio * adv, ratio.clamp(1 - clip_eps, 1 + clip_eps) * adv).mean()
 
 
 def bounds_loss(mu):
@@ -839,44 +633,48 @@ def bounds_loss(mu):
     return (mu.abs() - 1).clamp(min=0).pow(2).sum(-1).mean()
 
 
-def ppo_loss(logp, logp_old, adv, clip_eps):
-    """Negative of Eq. (6): L = E[min(ratio A, clip(ratio, 1-eps, 1+eps) A)], ratio = Eq. (5)."""
-    ratio = (logp - logp_old).exp()                                   # Eq. (5)
-    return -torch.min(ratio * adv, ratio.clamp(1 - clip_eps, 1 + clip_eps) * adv).mean()
+def total_loss(agent, mb, cfg):
+    """Line 20's loss on a minibatch: Eq. (6)'s clipped policy loss, plus the critic's squared
+    error (summed over value heads), minus an entropy bonus, plus the bounds penalty. Returns
+    the loss and its terms."""
+    mu, log_std = agent.gaussian(mb["s_hat"])
+    logp = agent.log_prob(mb["a"], mu, log_std)
+    adv = mb["adv"]
+    if cfg.adv_norm:
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    policy_loss = ppo_loss(logp, mb["logp"], adv, cfg.clip_eps)
+    value_loss = 0.5 * (agent.value(mb["s_hat"]) - mb["ret"]).pow(2).sum(-1).mean()
+    entropy = agent.entropy(log_std)
+    loss = (policy_loss + cfg.vf_coef * value_loss - cfg.ent_coef * entropy
+            + cfg.bound_coef * bounds_loss(mu))
+    return loss, dict(policy_loss=policy_loss, value_loss=value_loss, entropy=entropy, logp=logp)
 
 
 # =============================================================================================
 # Algorithm 1 -- RND-PPO (and the PPO baseline: the same loop with beta = 0, no predictor)
 # =============================================================================================
+# The paper's pseudocode, in our words:
+#   Input: E epochs, minibatch size B, M iterations, N_pre predictor steps
+#   1-3    initialise the policy and critic theta, RND's target phi and predictor phi_hat
+#   4      for m = 1 to M:
+#   5        collect T_m = {s_t, s_t+1, a_t, r_e_t} by running pi_theta
+#   6        update the observation normalisation parameters with T_m
+#   7-12     for N_pre steps: compute r_i = ||f_hat(s_t+1) - f(s_t+1)||^2 (Eq. 3) and
+#            take an Adam step of phi_hat on the mean of r_i over a minibatch
+#   13-14    normalise r_i and r_e
+#   15       total reward r = alpha r_e_hat + beta r_i_hat
+#   16       advantages A_t with the value V
+#   17-20    for E epochs, for each minibatch of B: maximise L(theta) of Eq. (6) with Adam
 
-# The cap on the policy's std that each algorithm does best with (the second sweep round). The
-# env clips forces to [-1, 1], so noise wider than the box is mostly clipped away, yet the
-# entropy bonus keeps paying for it: RND-PPO, which explores by its curiosity, ends up driving
-# on noise. PPO has nothing but that noise to explore with, and does better without a cap.
-STD_MAX = {"rnd_ppo": 1.0, "ppo": 0.0}
-
-# The discount of r_e that each algorithm does best with (the eighth sweep round). RND-PPO's
-# curiosity has its own value head and discount (gamma_i, 0.99), so r_e's can look far ahead, as
-# in the RND paper: with 0.99 a target 300 decisions away is worth 5 x 0.99^300 = 0.25 where the
-# route starts, little beside the curiosity, and with 0.999 it is worth 3.7. PPO's one stream
-# does worse with a longer horizon (12 and 11 of 20 development runs at 0.999 and 0.997,
-# against 16 at 0.99).
-GAMMA = {"rnd_ppo": 0.999, "ppo": 0.99}
-
-
-def std_cap(cfg):
-    """cfg.std_max, or where it is -1, the algorithm's own (STD_MAX); 0 means no cap."""
-    return STD_MAX[cfg.algo] if cfg.std_max == -1 else cfg.std_max
+EPISODE_WINDOW = 100      # metrics average the last 100 finished episodes
+SOLVED_RETURN = 4.8       # the paper's mark: 5 - length/MaxStep, the target reached nearly always
 
 
-def discount(cfg):
-    """cfg.gamma, or where it is -1, the algorithm's own (GAMMA)."""
-    return GAMMA[cfg.algo] if cfg.gamma == -1 else cfg.gamma
-
-
-def learning_rate(cfg, global_step):
-    """Adam's step size for the iteration that starts at global_step (lines 4 and 20)."""
-    return cfg.lr * (1.0 - global_step / cfg.total_timesteps if cfg.lr_decay else 1.0)
+def make_networks(cfg, device="cpu"):
+    """Lines 1-3: the actor-critic (theta) and RND's f (phi) and f_hat (phi_hat), seeded."""
+    torch.manual_seed(cfg.seed)
+    return (ActorCritic(cfg.hidden, cfg.layers, cfg.std_max, value_heads(cfg)).to(device),
+            RND(cfg.rnd_hidden, cfg.rnd_k, cfg.rnd_input).to(device))
 
 
 def value_heads(cfg):
@@ -884,19 +682,311 @@ def value_heads(cfg):
     return cfg.value_heads if cfg.algo == "rnd_ppo" else 1
 
 
-def make_networks(cfg, device="cpu"):
-    """The actor-critic (theta) and RND's f (phi) and f_hat (phi_hat), seeded by cfg.seed."""
-    torch.manual_seed(cfg.seed)
-    return (ActorCritic(cfg.hidden, cfg.layers, std_cap(cfg), value_heads(cfg)).to(device),
-            RND(cfg.rnd_hidden, cfg.rnd_k, cfg.rnd_input).to(device))
+def learning_rate(cfg, global_step):
+    """Adam's step size for the iteration that starts at global_step (lines 4 and 20)."""
+    return cfg.lr * (1.0 - global_step / cfg.total_timesteps if cfg.lr_decay else 1.0)
+
+
+def collect(arena, agent, obs_norm, obs, rng, T):
+    """Line 5: T decisions of pi_theta in each of the arena's N copies, from `obs`. Returns T_m,
+    a dict of (T, N, ...) arrays, and the observation to go on from.
+
+    s_hat (s_t) is stored normalised, as the policy saw it: line 6 moves the statistics, and
+    Eq. (5)'s ratio must compare the old and new policy on the same input. s_next (s_t+1) is
+    stored raw: line 6 learns from it, and lines 7-12 normalise it afterwards."""
+    N, H, device = arena.num_envs, agent.heads, agent.log_std.device
+    s_hat = np.zeros((T, N, OBS_DIM), np.float32)
+    s_next = np.zeros((T, N, OBS_DIM), np.float32)   # the final obs where an episode ended
+    a = np.zeros((T, N, 2), np.float32)
+    r_e, terminated, truncated = np.zeros((T, N)), np.zeros((T, N), bool), np.zeros((T, N), bool)
+    episodes = []   # (return, length, reached the target) of each episode that ended
+    pi = numpy_policy(agent)   # pi_theta as it is now, in numpy (after train(): for speed)
+    for t in range(T):
+        s_hat[t] = obs_norm.normalise(obs)
+        a[t] = pi(s_hat[t], rng)                                          # a_t ~ pi_theta(.|s_t)
+        obs, r_e[t], terminated[t], truncated[t], info = arena.step(a[t])   # the env clips a_t
+        s_next[t] = info["final_obs"]
+        episodes += [(float(info["episode"]["r"][i]), int(info["episode"]["l"][i]),
+                      bool(terminated[t, i])) for i in np.flatnonzero(info["_episode"])]
+    done = terminated | truncated
+    # log pi(a_t|s_t) and V(s_t) of the policy that acted, for all of T_m in one pass: the
+    # numbers Eq. (5)'s ratio is taken against. V(s_t+1) for line 16: the next V(s_t), V(obs)
+    # after the last decision, and V(final obs) where line 16 bootstraps an ended episode (at
+    # a cut by MaxStep, and with two value heads at every end: r_i's head is non-episodic).
+    with torch.inference_mode():
+        s_all = torch.as_tensor(s_hat.reshape(T * N, OBS_DIM), device=device)
+        mu, log_std = agent.gaussian(s_all)
+        logp = agent.log_prob(torch.as_tensor(a.reshape(T * N, 2), device=device), mu, log_std)
+        v = agent.value(s_all).cpu().numpy().reshape(T, N, H).astype(np.float64)
+        v_last = agent.value(torch.as_tensor(obs_norm.normalise(obs), device=device)).cpu().numpy()
+        v_final, ends = np.zeros((T, N, H)), done if H == 2 else truncated
+        if ends.any():
+            v_final[ends] = agent.value(torch.as_tensor(obs_norm.normalise(s_next[ends]),
+                                                        device=device)).cpu().numpy()
+        v_next = np.where(done[..., None], v_final, np.concatenate([v[1:], v_last[None]]))
+        batch = dict(s_hat=s_hat, s_next=s_next, a=a, r_e=r_e, terminated=terminated,
+                     truncated=truncated, done=done, logp=logp.cpu().numpy().reshape(T, N),
+                     mu=mu, std=agent.std(), v=v, v_next=v_next, episodes=episodes)
+    return batch, obs
+
+
+def train_predictor(rnd, rnd_opt, s_next_hat, n_pre, batch_size, rng):
+    """Lines 7-12: r_i of Eq. (3) on every s_t+1 of T_m, then N_pre Adam steps of f_hat on the
+    distillation loss, the mean r_i of a minibatch of B. Lines 8-9 sample a_t ~ pi and
+    s_t+1 ~ p: those samples are T_m's, so r_i is the novelty met while collecting. Returns
+    r_i as it was before the steps, and each step's loss."""
+    with torch.no_grad():
+        f_s = rnd.f(rnd.seen(s_next_hat))   # the fixed target's, once for all of T_m
+        r_i = rnd.r_i(s_next_hat, f_s)
+    losses = []
+    for _ in range(n_pre):
+        mb = torch.as_tensor(rng.choice(len(s_next_hat), batch_size, replace=False))
+        loss = rnd.r_i(s_next_hat[mb], f_s[mb]).mean()
+        rnd_opt.zero_grad()
+        loss.backward()
+        rnd_opt.step()
+        losses.append(loss.detach())
+    return r_i, losses
+
+
+def ppo_update(agent, opt, data, cfg, rng):
+    """Lines 17-20: E epochs over T_m, each shuffled and cut into minibatches of B, an Adam step
+    on line 20's loss for each. Returns, per epoch, what each minibatch's step saw: its loss
+    terms and the log-ratio of Eq. (5), detached."""
+    epochs, n = [], len(data["s_hat"])
+    for _ in range(cfg.epochs):
+        # T_m shuffled once per epoch, then cut into minibatches of B: slices of the
+        # shuffled copy are views, where gathering each minibatch would copy it again
+        order = torch.as_tensor(rng.permutation(n))
+        shuffled = {k: x.index_select(0, order) for k, x in data.items()}   # = x[order]
+        steps = []
+        for start in range(0, n, cfg.batch_size):
+            mb = {k: x[start:start + cfg.batch_size] for k, x in shuffled.items()}
+            loss, terms = total_loss(agent, mb, cfg)
+            opt.zero_grad()
+            loss.backward()
+            opt.step(max_grad_norm=cfg.max_grad_norm)   # the gradient clipped, then Adam
+            steps.append({k: x.detach() for k, x in terms.items()} | {"logp_old": mb["logp"]})
+        epochs.append(steps)
+    return epochs
+
+
+def train(cfg, start=None):
+    """Algorithm 1: trains cfg.algo on cfg.scene, and yields a record of each iteration (the
+    values its lines produced, and `state`, what a checkpoint holds). `start` is a checkpoint
+    to go on from. It writes nothing: run() keeps the records in files, and checks cfg first.
+
+        for record in train(Config(total_timesteps=20_000)):
+            print(record["global_step"], record["r_i"].mean())
+    """
+    torch.set_num_threads(cfg.torch_threads)
+    device = torch.device("cuda" if cfg.device == "cuda" or (
+        cfg.device == "auto" and torch.cuda.is_available()) else "cpu")
+    rnd_on = cfg.algo == "rnd_ppo"
+    beta = cfg.beta if rnd_on else 0.0   # the PPO baseline: no intrinsic reward
+    T, N, H, gamma = cfg.num_steps, cfg.num_envs, value_heads(cfg), cfg.gamma
+    rng = np.random.default_rng(cfg.seed)   # actions' noise and minibatches
+    arena = AGVArena(scene_from_dict(start["scene"]) if start else cfg.scene, N, seed=cfg.seed)
+    obs, _ = arena.reset()
+
+    # Lines 1-3: initialise theta (policy and critic), phi (f, fixed) and phi_hat (f_hat)
+    agent, rnd = make_networks(cfg, device)
+    opt = Adam(agent.parameters(), lr=cfg.lr, eps=1e-5)   # Adam: torch's, faster (after train())
+    rnd_opt = Adam(rnd.f_hat.parameters(), lr=cfg.rnd_lr)
+    obs_norm = RunningMeanStd(OBS_DIM)
+    r_e_norm = RewardNormaliser(N, gamma)
+    r_i_norm = RewardNormaliser(N, cfg.gamma_i, cfg.r_i_window or math.inf)
+    state = dict(agent=agent, rnd=rnd, opt=opt, rnd_opt=rnd_opt, obs_norm=obs_norm,
+                 r_e_norm=r_e_norm, r_i_norm=r_i_norm, rng=rng, arena=arena)
+    if start:   # go on where a checkpoint stopped (run() has checked that it fits)
+        global_step = restore(state, start)
+    else:   # warm the observation statistics up with a random policy (RND's recipe)
+        global_step = math.ceil(cfg.warmup_steps / N) * N   # counted as steps
+        for _ in range(global_step // N):
+            obs_norm.update(arena.step(rng.uniform(-1, 1, (N, 2)))[0])
+        obs, _ = arena.reset()
+
+    # Line 4: for m = 1 to M, M = total_timesteps / (num_envs x num_steps) iterations
+    while global_step < cfg.total_timesteps:
+        lr = opt.lr = learning_rate(cfg, global_step)
+        # Line 5: collect T_m = {s_t, s_t+1, a_t, r_e_t} by running pi_theta for T decisions
+        batch, obs = collect(arena, agent, obs_norm, obs, rng, T)
+        # Line 6: update the observation normalisation parameters with T_m
+        obs_norm.update(batch["s_next"])
+        # Lines 7-12: intrinsic reward r_i of Eq. (3) on s_t+1, and N_pre Adam steps of f_hat
+        r_i, rnd_losses = np.zeros((T, N)), []
+        if rnd_on:
+            s_next_hat = obs_norm.normalise(batch["s_next"].reshape(T * N, OBS_DIM))
+            r_i, rnd_losses = train_predictor(rnd, rnd_opt, torch.as_tensor(
+                s_next_hat, device=device), cfg.n_pre, cfg.batch_size, rng)
+            r_i = r_i.reshape(T, N).cpu().numpy()
+        # Lines 13-14: normalise r_i by the running std of its discounted return; r_e too
+        # with --norm-r-e, as the paper writes it (off: see the README's "How a run fails")
+        if rnd_on:
+            r_i_norm.update(r_i)
+        r_i_hat = r_i_norm.normalise(r_i) if rnd_on else r_i
+        if cfg.norm_r_e:
+            r_e_norm.update(batch["r_e"])
+        r_e_hat = r_e_norm.normalise(batch["r_e"]) if cfg.norm_r_e else batch["r_e"]
+        # Line 15: total reward
+        r = cfg.alpha * r_e_hat + beta * r_i_hat
+        # Line 16: advantages with the value (GAE; Eq. (4) is its lambda = 1 case). With two
+        # value heads (RND-PPO's default) line 15's sum is taken over the advantages of its
+        # two parts instead, each with its own discount: r_e's ends with the episode, r_i's
+        # does not (never terminated, only bootstrapped), so reaching the target does not
+        # cost the curiosity still to come. PPO, and --value-heads 1, take the paper's line.
+        v, v_next, term, done = batch["v"], batch["v_next"], batch["terminated"], batch["done"]
+        if H == 1:
+            adv, ret = gae(r, v[..., 0], v_next[..., 0], term, done, gamma, cfg.gae_lambda)
+            ret = ret[..., None]
+        else:
+            adv_e, ret_e = gae(cfg.alpha * r_e_hat, v[..., 0], v_next[..., 0], term, done,
+                               gamma, cfg.gae_lambda)
+            adv_i, ret_i = gae(beta * r_i_hat, v[..., 1], v_next[..., 1], np.zeros_like(done),
+                               done, cfg.gamma_i, cfg.gae_lambda)
+            adv, ret = adv_e + adv_i, np.stack([ret_e, ret_i], axis=-1)
+        # Lines 17-20: E epochs of minibatches of B, maximising Eq. (6) with Adam
+        data = {k: torch.as_tensor(x.reshape(T * N, *x.shape[2:]), dtype=torch.float32,
+                                   device=device) for k, x in dict(
+            s_hat=batch["s_hat"], a=batch["a"], logp=batch["logp"], adv=adv, ret=ret).items()}
+        updates = ppo_update(agent, opt, data, cfg, rng)
+        global_step += T * N
+        yield dict(batch, global_step=global_step, lr=lr, state=state, r_i=r_i,
+                   rnd_losses=rnd_losses, r_i_hat=r_i_hat, r_e_hat=r_e_hat, r=r, adv=adv,
+                   ret=ret, updates=updates)
+
+
+# =============================================================================================
+# Speed: the same numbers as the plain code, faster on small networks
+# =============================================================================================
+# Just shuttling this code away from train(). Each piece says what it replaces; the tests
+# check that it gives the same numbers (to the bit, or to float32 rounding where it says so).
+
+class Adam:
+    """Adam (Kingma and Ba, 2015), the optimiser of lines 12 and 20, written out step by step as
+    torch.optim.Adam computes it (its single-tensor path: on one torch thread, the same numbers
+    bit for bit). Why not torch's own: creating a first torch.optim optimiser imports
+    torch._dynamo, 0.8 s of start-up.
+
+    The parameters are gathered into one flat vector, `flat`, and each becomes a view into it,
+    so that a step is five tensor operations on all the numbers at once instead of five per
+    weight and bias: on networks this small each operation's fixed cost, not its arithmetic, is
+    what a step spends (the same numbers: each number gets the same arithmetic)."""
+
+    def __init__(self, params, lr, betas=(0.9, 0.999), eps=1e-8):
+        self.params, self.lr, self.betas, self.eps, self.steps = list(params), lr, betas, eps, 0
+        with torch.no_grad():
+            self.flat = torch.cat([p.reshape(-1) for p in self.params])
+        for p, view in zip(self.params, self.per_parameter(self.flat)):
+            p.data = view   # p's numbers now live in flat: a step of flat moves p
+        self.m = torch.zeros_like(self.flat)   # running mean of the gradient
+        self.v = torch.zeros_like(self.flat)   # ... and of its square
+        self.g, self.denom = torch.zeros_like(self.flat), torch.zeros_like(self.flat)   # scratch
+
+    def per_parameter(self, flat):
+        """A flat vector such as flat, m or v as one view per parameter, in its shape."""
+        return [x.view_as(p) for x, p in
+                zip(flat.split([p.numel() for p in self.params]), self.params)]
+
+    def zero_grad(self):
+        for p in self.params:
+            p.grad = None
+
+    @torch.no_grad()
+    def step(self, max_grad_norm=math.inf):
+        """One step on the gradients of the last backward(), first scaled down together to a
+        norm of at most max_grad_norm (PPO's gradient clipping, as in
+        torch.nn.utils.clip_grad_norm_, which takes the norm per tensor first and so rounds it
+        differently in the last bits)."""
+        g = torch.cat([p.grad.reshape(-1) for p in self.params], out=self.g)   # flat
+        if max_grad_norm < math.inf:
+            norm = torch.linalg.vector_norm(g)   # of all the gradients together
+            g.mul_((max_grad_norm / (norm + 1e-6)).clamp(max=1.0))
+        beta1, beta2 = self.betas
+        self.steps += 1
+        step_size = self.lr / (1 - beta1 ** self.steps)   # the bias corrections of m and v
+        v_correction = math.sqrt(1 - beta2 ** self.steps)
+        self.m.lerp_(g, 1 - beta1)
+        self.v.mul_(beta2).addcmul_(g, g, value=1 - beta2)
+        denom = torch.sqrt(self.v, out=self.denom).div_(v_correction).add_(self.eps)
+        self.flat.addcdiv_(self.m, denom, value=-step_size)
+
+    def state_dict(self):   # the moments one tensor per parameter, as torch.optim keeps them
+        return {"steps": self.steps, "lr": self.lr, "m": self.per_parameter(self.m),
+                "v": self.per_parameter(self.v)}
+
+    def load_state_dict(self, state):
+        if not isinstance(state, dict) or "m" not in state:   # e.g. torch.optim.Adam's
+            raise ValueError("its optimiser state is not this file's Adam's")
+        for mine, saved in ((self.m, state["m"]), (self.v, state["v"])):
+            mine = self.per_parameter(mine)
+            if [x.shape for x in mine] != [x.shape for x in saved]:
+                raise ValueError("its moments have other shapes than the parameters")
+            for x, y in zip(mine, saved):
+                x.copy_(y)
+        self.steps, self.lr = state["steps"], state["lr"]
+
+
+def mlp_forward(self, x):
+    """MLP.forward: nn.Sequential's numbers, calling torch's functions directly, without the
+    per-module call machinery that costs more than these small layers themselves."""
+    for layer, act in zip(self.linears, self.acts):   # every layer but the last
+        x = act.forward(nn.functional.linear(x, layer.weight, layer.bias))
+    return nn.functional.linear(x, self.linears[-1].weight, self.linears[-1].bias)
+
+
+MLP.forward = mlp_forward
+
+
+def numpy_policy(agent):
+    """a ~ pi_theta(.|s) as a numpy function of (s, rng), on the weights as they are now: the
+    decisions of line 5. A decision sees only num_envs states: for so few, torch's fixed cost
+    per call is most of the time, and each switch between torch and the numpy env slows both.
+    The same function as ActorCritic.gaussian(), rounded differently in the last bits; PPO
+    takes the log-probs of the samples from torch, in one pass after collecting."""
+    layers = [(layer.weight.detach().cpu().numpy().T, layer.bias.detach().cpu().numpy())
+              for layer in agent.actor.linears]
+    std = agent.std().detach().cpu().numpy()
+
+    def sample(s, rng):
+        for weight, bias in layers[:-1]:
+            s = np.tanh(s @ weight + bias)
+        mu = s @ layers[-1][0] + layers[-1][1]
+        return mu + std * rng.standard_normal(mu.shape, dtype=np.float32)
+    return sample
+
+
+def observe_restarts(arena, idx, state):
+    """AGVArena.step's observations when the copies idx have finished: (final_obs, obs), the
+    obs every copy ended the decision in, and the same with the restarted copies' first obs of
+    their new episode. One ray cast sees both: rays cost numpy's fixed cost per call more than
+    their arithmetic, so two casts would cost nearly twice one."""
+    everyone, n = np.arange(arena.num_envs), arena.num_envs
+    ended = state, arena.headings.copy(), arena.target_positions.copy()
+    arena._reset_copies(idx)
+    started = arena._state()[idx], arena.headings[idx], arena.target_positions[idx]
+    both = arena._observe(np.concatenate([everyone, idx]), *map(np.concatenate,
+                                                                zip(ended, started)))
+    obs = both[:n].copy()
+    obs[idx] = both[n:]
+    return both[:n], obs
+
+
+# =============================================================================================
+# Input checks: settings and scenes that cannot train are refused before anything runs
+# =============================================================================================
+
+def field_type(field):
+    """The type of a Config field (its annotation, a string under `from __future__`)."""
+    return {"int": int, "float": float, "str": str, "bool": bool}.get(field.type, field.type)
 
 
 def validate(cfg, scene=None):
     """Refuse settings that cannot train, before anything is written, naming the valid choices.
     `scene`: the layout a resumed run trained on (its checkpoint's), which need not be in SCENES."""
     problems = []
-    for field in dataclasses.fields(Config):   # each value of its default's type
-        value, kind = getattr(cfg, field.name), type(field.default)
+    for field in dataclasses.fields(Config):   # each value of its field's type
+        value, kind = getattr(cfg, field.name), field_type(field)
         allowed = (int, float) if kind is float else kind   # lr 1 is a float too
         if not isinstance(value, allowed) or isinstance(value, bool) != (kind is bool):
             problems.append(f"{field.name} must be of type {kind.__name__}, got {value!r}")
@@ -904,6 +994,11 @@ def validate(cfg, scene=None):
         raise ValueError("invalid settings:\n  " + "\n  ".join(problems))
     if cfg.scene not in SCENES and (scene is None or scene.name != cfg.scene):
         problems.append(f"unknown scene {cfg.scene!r}; valid scenes: {', '.join(SCENES)}")
+    else:
+        try:
+            check_scene(scene or SCENES[cfg.scene])
+        except ValueError as e:
+            problems.append(str(e))
     if cfg.algo not in ("rnd_ppo", "ppo"):
         problems.append(f"unknown algo {cfg.algo!r}; valid: rnd_ppo, ppo")
     if cfg.value_heads not in (1, 2):
@@ -922,13 +1017,9 @@ def validate(cfg, scene=None):
                  "vf_coef", "max_grad_norm", "clip_eps", "bound_coef", "r_i_window"):
         if not getattr(cfg, name) >= 0:
             problems.append(f"{name} must be >= 0, got {getattr(cfg, name)}")
-    if not (cfg.std_max >= 0 or cfg.std_max == -1):
-        problems.append(f"std_max must be >= 0 (0: no cap) or -1 (the algorithm's own), got "
-                        f"{cfg.std_max}")
-    if not (0 <= cfg.gamma <= 1 or cfg.gamma == -1):
-        problems.append(f"gamma must lie in [0, 1] or be -1 (the algorithm's own), got "
-                        f"{cfg.gamma}")
-    for name in ("gamma_i", "gae_lambda"):
+    if not cfg.std_max >= 0:
+        problems.append(f"std_max must be >= 0 (0: no cap), got {cfg.std_max}")
+    for name in ("gamma", "gamma_i", "gae_lambda"):
         if not 0 <= getattr(cfg, name) <= 1:
             problems.append(f"{name} must lie in [0, 1], got {getattr(cfg, name)}")
     if cfg.batch_size > cfg.num_envs * cfg.num_steps:
@@ -942,222 +1033,91 @@ def validate(cfg, scene=None):
     return cfg
 
 
-EPISODE_WINDOW = 100      # metrics average the last 100 finished episodes
-SOLVED_RETURN = 4.8       # the paper's mark: 5 - length/MaxStep, the target reached nearly always
+def check_scene(scene):
+    """The scene, its coordinates as tuples (lists are welcome), if its sizes are finite and
+    positive and its start and targets lie in the walls and off the shelves; else ValueError."""
+    as_tuples = lambda x: tuple(map(as_tuples, x)) if isinstance(x, (list, tuple)) else x
+    scene = dataclasses.replace(scene, **{k: as_tuples(getattr(scene, k)) for k in
+                                          ("start", "targets", "shelves")})
+    half = scene.side / 2
+    try:
+        finite = np.isfinite(np.array([scene.side, scene.ray_length, *scene.start, *np.ravel(
+            scene.targets), *np.ravel(scene.shelves)], dtype=float)).all()
+    except (TypeError, ValueError):   # not numbers at all
+        finite = False
+    if not finite:
+        raise ValueError(f"scene {scene.name!r}: sizes and coordinates must be finite "
+                         "numbers (no NaN or inf)")
+    if not isinstance(scene.max_steps, int) or isinstance(scene.max_steps, bool):
+        raise ValueError(f"scene {scene.name!r}: max_steps must be an integer, got "
+                         f"{scene.max_steps!r}")
+    if scene.side <= 0 or scene.max_steps <= 0 or scene.ray_length <= 0 or not scene.targets:
+        raise ValueError(f"scene {scene.name!r}: side, max_steps and ray_length must be "
+                         "positive and there must be at least one target spot")
+    for x0, z0, x1, z1 in scene.shelves:
+        if not (-half <= x0 < x1 <= half and -half <= z0 < z1 <= half):
+            raise ValueError(f"scene {scene.name!r}: shelf {(x0, z0, x1, z1)} must have "
+                             f"x_min < x_max, z_min < z_max and lie inside +-{half}")
+    for what, (x, z), r in [("start", scene.start, AGV_RADIUS)] + \
+            [("target", t, TARGET_RADIUS) for t in scene.targets]:
+        if abs(x) > half - r or abs(z) > half - r:
+            raise ValueError(f"scene {scene.name!r}: {what} {(x, z)} is not inside the walls")
+        if any(box_distance((x, z), s) < r for s in scene.shelves):
+            raise ValueError(f"scene {scene.name!r}: {what} {(x, z)} overlaps a shelf")
+    return scene
 
 
-def train(cfg, resume=None, overwrite=False, quiet=False, stopwatch=None, explain=None):
-    """Algorithm 1. Trains `cfg.algo` on `cfg.scene` and returns the run directory, where
-    RunFiles keeps config.json, metrics.csv, model.pt and curves.png. `resume` is a model.pt
-    whose run goes on, in its own directory. A new run refuses a directory that holds a run,
-    unless `overwrite`. `stopwatch` (a Stopwatch) collects the time spent in each phase;
-    `explain(line, **values)` is shown what each pseudocode line produced (--explain).
+@functools.cache   # once per layout: an arena is built many times
+def warn_if_unreachable(scene):
+    """A warning for every target that the AGV cannot touch from the start (a flood fill over
+    cells of 10 cm, coarser in arenas over 20 m so that it stays quick: side / 200)."""
+    for target in scene.targets:
+        if not can_touch(scene, target, res=max(0.1, scene.side / 200)):
+            warnings.warn(f"scene {scene.name!r}: the AGV cannot reach target {target} from "
+                          "the start: the shelves leave no way wide enough", stacklevel=3)
 
-    Ctrl-C finishes the current iteration, saves everything and raises Interrupted, which says
-    how to continue; a NaN or inf in a loss raises FloatingPointError naming it, after saving
-    the last good iteration to model.pt. A bad file or place raises RunError. Nothing is
-    written before every setting and file has been checked.
-    """
-    ckpt = load_checkpoint(resume) if resume else None
-    scene = scene_from_dict(ckpt["scene"]) if ckpt else None   # a resumed run keeps its layout
-    if resume:
-        cfg = dataclasses.replace(cfg, out=resume_dir(cfg, resume))
-    validate(cfg, scene)
-    torch.set_num_threads(cfg.torch_threads)
-    device = torch.device("cuda" if cfg.device == "cuda" or (
-        cfg.device == "auto" and torch.cuda.is_available()) else "cpu")
-    rnd_on = cfg.algo == "rnd_ppo"
-    beta = cfg.beta if rnd_on else 0.0   # the PPO baseline: no intrinsic reward
-    T, N, H, gamma = cfg.num_steps, cfg.num_envs, value_heads(cfg), discount(cfg)
-    rng = np.random.default_rng(cfg.seed)
-    arena = AGVArena(scene or cfg.scene, N, seed=cfg.seed)
-    obs, _ = arena.reset()
 
-    # Lines 1-3: initialise theta (policy and critic), phi (f, fixed) and phi_hat (f_hat).
-    agent, rnd = make_networks(cfg, device)
-    opt = Adam(agent.parameters(), lr=cfg.lr, eps=1e-5)
-    rnd_opt = Adam(rnd.f_hat.parameters(), lr=cfg.rnd_lr)
-    obs_rms = RunningMeanStd(OBS_DIM)
-    r_e_norm = RewardNormaliser(N, gamma)
-    r_i_norm = RewardNormaliser(N, cfg.gamma_i, cfg.r_i_window or math.inf)
-    show = explain or (lambda line, **values: None)   # --explain prints them; else a no-op
-    show("1-3", agent=agent, rnd=rnd)
+def can_touch(scene, target, res=0.1):
+    """Whether the AGV's centre can get within touching distance of `target` from the start."""
+    reach, (x, z) = reachable_cells(scene, res)
+    return bool((reach & (np.hypot(x - target[0], z - target[1])
+                          <= AGV_RADIUS + TARGET_RADIUS)).any())
 
-    # TRY NOT TO MODIFY: the run's files, and where a resumed run left off
-    files = RunFiles(cfg, dict(agent=agent, rnd=rnd, opt=opt, rnd_opt=rnd_opt, obs_rms=obs_rms,
-                               r_e_norm=r_e_norm, r_i_norm=r_i_norm), rng, arena, quiet)
-    global_step, episodes = files.start(resume, ckpt, overwrite)   # episodes: deque of
-    # (return, length, reached) of the last EPISODE_WINDOW episodes
-    if resume is None:   # warm the observation statistics up with a random policy (RND's recipe)
-        for _ in range(math.ceil(cfg.warmup_steps / N)):
-            obs, *_ = arena.step(rng.uniform(-1, 1, (N, 2)))
-            obs_rms.update(obs)
-            global_step += N
-        obs, _ = arena.reset()
-        show("warm-up", steps=global_step, obs_rms=obs_rms)
 
-    lap = (stopwatch or Stopwatch()).lap   # lap("env"): the time since the last lap went to env
-    lap("start-up")
+def reachable_cells(scene, res=0.1):
+    """Where the AGV's centre can get to from the start: a flood fill over a grid of cells of
+    side `res` whose centres keep the AGV (and its contact skin) clear of every box.
+    Returns (reach, centres): a boolean grid, and the cell centres as (2, n, n) x and z."""
+    h = scene.side / 2
+    c = np.arange(-h + res / 2, h, res)
+    x, z = np.meshgrid(c, c, indexing="ij")
+    free = np.ones_like(x, dtype=bool)
+    for x0, z0, x1, z1 in scene.boxes:
+        dx, dz = np.maximum(np.maximum(x0 - x, 0), x - x1), np.maximum(np.maximum(z0 - z, 0), z - z1)
+        free &= np.hypot(dx, dz) > AGV_RADIUS + CONTACT_SKIN
+    reach = np.zeros_like(free)
+    reach[tuple(np.minimum(((np.array(scene.start) + h) / res).astype(int), len(c) - 1))] = True
+    while True:   # grow by one cell in the four directions, until nothing new is reached
+        grown = reach.copy()
+        grown[1:] |= reach[:-1]
+        grown[:-1] |= reach[1:]
+        grown[:, 1:] |= reach[:, :-1]
+        grown[:, :-1] |= reach[:, 1:]
+        grown &= free
+        if (grown == reach).all():
+            return reach, np.stack([x, z])
+        reach = grown
 
-    def s_norm(x):   # the observation every network sees
-        return torch.as_tensor(obs_rms.normalise(x), device=device)
 
-    with deferred_interrupt() as stop, files:   # leaving saves model.pt (and curves.png)
-        # Line 4: for m = 1 to M, M = total_timesteps / (num_envs x num_steps) iterations
-        while global_step < cfg.total_timesteps and not stop["now"]:
-            lr = opt.lr = learning_rate(cfg, global_step)
-
-            # Line 5: collect T_m = {s_t, s_t+1, a_t, r_e_t} by running pi_theta for T decisions.
-            # s_t is stored normalised, as the policy saw it: line 6 moves the statistics, and
-            # Eq. (5)'s ratio must compare the old and new policy on the same input. s_t+1 is
-            # stored raw: line 6 learns from it, and lines 7-12 normalise it afterwards.
-            s = np.zeros((T, N, OBS_DIM), np.float32)
-            s_next = np.zeros((T, N, OBS_DIM), np.float32)   # the final obs where an episode ended
-            a = np.zeros((T, N, 2), np.float32)
-            r_e, v_final = np.zeros((T, N)), np.zeros((T, N, H))   # v_final: V(final obs)
-            terminated, truncated = np.zeros((T, N), bool), np.zeros((T, N), bool)
-            pi = agent.sampler()   # pi_theta in numpy, as it is for this iteration (no step
-            # comes before line 20): the T decisions touch no torch, the rest sees T_m at once
-            lap("bookkeeping")
-            for t in range(T):
-                s[t] = obs_rms.normalise(obs)
-                a[t] = pi(s[t], rng)   # a_t ~ pi_theta(.|s_t)
-                lap("policy forward")
-                obs, r_e[t], terminated[t], truncated[t], info = arena.step(a[t])  # env clips a
-                lap("env")
-                s_next[t] = info["final_obs"]
-                for i in np.flatnonzero(info["_episode"]):   # TRY NOT TO MODIFY: episode stats
-                    episodes.append((float(info["episode"]["r"][i]), int(info["episode"]["l"][i]),
-                                     bool(terminated[t, i])))
-                lap("bookkeeping")
-            done = terminated | truncated
-            # log pi(a_t|s_t) and V(s_t) under the policy that acted (it has not changed since),
-            # in torch, the numbers Eq. (5)'s ratio is taken against, for all of T_m in one pass
-            with torch.inference_mode():
-                s_all = torch.as_tensor(s.reshape(T * N, OBS_DIM), device=device)
-                mu_old, log_std = agent.gaussian(s_all)
-                logp = agent.log_prob(torch.as_tensor(a.reshape(T * N, 2), device=device),
-                                      mu_old, log_std).cpu().numpy().reshape(T, N)
-                v = agent.value(s_all).cpu().numpy().reshape(T, N, H).astype(np.float64)
-                v_last = agent.value(s_norm(obs)).cpu().numpy()
-                # V(final obs), where line 16 bootstraps it: at a cut by MaxStep, and with two
-                # value heads at every end (r_i's head is non-episodic)
-                ends = done if H == 2 else truncated
-                if ends.any():
-                    v_final[ends] = agent.value(s_norm(s_next[ends])).cpu().numpy()
-            lap("policy forward")
-            show("5", s=s, s_next=s_next, a=a, r_e=r_e, terminated=terminated, done=done)
-
-            # Line 6: update the observation normalisation parameters with T_m
-            obs_rms.update(s_next)
-            show("6", obs_rms=obs_rms)
-
-            # Lines 7-12: intrinsic reward r_i of Eq. (3) on s_t+1, and N_pre Adam steps of f_hat
-            # on the distillation loss. Lines 8-9 sample a_t ~ pi and s_t+1 ~ p: those samples are
-            # T_m's, collected on line 5: r_i is the novelty the agent met while collecting.
-            rnd_loss, r_i = float("nan"), np.zeros((T, N))
-            if rnd_on:
-                s_next_norm = s_norm(s_next.reshape(T * N, OBS_DIM))
-                with torch.no_grad():
-                    f_s = rnd.f(rnd.seen(s_next_norm))   # the fixed target's, for all of T_m
-                    r_i = rnd.r_i(s_next_norm, f_s).reshape(T, N).cpu().numpy()
-                for _ in range(cfg.n_pre):
-                    mb = torch.as_tensor(rng.choice(T * N, cfg.batch_size, replace=False))
-                    loss = rnd.r_i(s_next_norm[mb], f_s[mb]).mean()
-                    rnd_loss = check_finite("RND loss", loss.item(), global_step)
-                    rnd_opt.zero_grad()
-                    loss.backward()
-                    rnd_opt.step()
-            show("7-12", r_i=r_i, rnd=rnd if rnd_on else None, n_pre=cfg.n_pre,
-                 s_next_norm=s_next_norm if rnd_on else None)
-            # Lines 13-14: normalise r_i by the running std of its discounted return; r_e too
-            # with --norm-r-e, as the paper writes it (Config.norm_r_e says why it is off)
-            r_i_hat = r_i_norm(r_i) if rnd_on else r_i
-            r_e_hat = r_e_norm(r_e) if cfg.norm_r_e else r_e
-            lap("RND and normalisers (lines 6-14)")
-            show("13-14", r_i_hat=r_i_hat, r_e_hat=r_e_hat, r_i_scale=r_i_norm.scale,
-                 r_e_scale=r_e_norm.scale if cfg.norm_r_e else None, rnd_on=rnd_on)
-            # Line 15: total reward
-            r = cfg.alpha * r_e_hat + beta * r_i_hat
-            show("15", r=r, alpha=cfg.alpha, beta=beta)
-            # Line 16: advantages with the value (GAE; Eq. (4) is its lambda = 1 case). With two
-            # value heads (RND-PPO's default) line 15's sum is taken over the advantages of its
-            # two parts instead, each with its own discount: r_e's ends with the episode, r_i's
-            # does not (never terminated, only bootstrapped), so reaching the target does not
-            # cost the curiosity still to come. PPO, and --value-heads 1, take the paper's line.
-            v_next = np.where(done[..., None], v_final, np.concatenate([v[1:], v_last[None]]))
-            if H == 1:
-                adv, ret = gae(r, v[..., 0], v_next[..., 0], terminated, done, gamma,
-                               cfg.gae_lambda)
-                ret = ret[..., None]
-            else:
-                adv_e, ret_e = gae(cfg.alpha * r_e_hat, v[..., 0], v_next[..., 0], terminated,
-                                   done, gamma, cfg.gae_lambda)
-                adv_i, ret_i = gae(beta * r_i_hat, v[..., 1], v_next[..., 1], np.zeros_like(done),
-                                   done, cfg.gamma_i, cfg.gae_lambda)
-                adv, ret = adv_e + adv_i, np.stack([ret_e, ret_i], axis=-1)
-            show("16", adv=adv, ret=ret, v=v, gamma=gamma, gamma_i=cfg.gamma_i)
-
-            # Lines 17-20: E epochs of minibatches of B, maximising Eq. (6) with Adam
-            data = {k: torch.as_tensor(x.reshape(T * N, *x.shape[2:]), dtype=torch.float32,
-                                       device=device)
-                    for k, x in dict(s=s, a=a, logp=logp, adv=adv, ret=ret).items()}
-            # TRY NOT TO MODIFY: what T_m looked like, for metrics.csv (how a run fails)
-            diagnosis = dict(
-                clip_frac=float((np.abs(a) > 1).mean()), mu_abs=mu_old.abs().mean().item(),
-                std=agent.std().mean().item(),
-                r_e_scale=float(r_e_norm.scale) if cfg.norm_r_e else 1.0,
-                r_i_scale=float(r_i_norm.scale) if rnd_on else float("nan"),
-                r_e_hat_max=float(np.abs(r_e_hat).max()), r_i_hat_max=float(np.abs(r_i_hat).max()),
-                explained_var=explained_variance(ret.sum(-1), v.sum(-1)))
-            for epoch in range(cfg.epochs):
-                kls = []
-                # T_m shuffled once per epoch, then cut into minibatches of B: slices of the
-                # shuffled copy are views, where gathering each minibatch would copy it again
-                order = torch.as_tensor(rng.permutation(T * N))
-                shuffled = {k: x.index_select(0, order) for k, x in data.items()}   # = x[order]
-                for start in range(0, T * N, cfg.batch_size):
-                    mb = {k: x[start:start + cfg.batch_size] for k, x in shuffled.items()}
-                    mu, log_std = agent.gaussian(mb["s"])
-                    logp_new = agent.log_prob(mb["a"], mu, log_std)
-                    adv_mb = mb["adv"]
-                    if cfg.adv_norm:
-                        adv_mb = (adv_mb - adv_mb.mean()) / (adv_mb.std() + 1e-8)
-                    policy_loss = ppo_loss(logp_new, mb["logp"], adv_mb, cfg.clip_eps)
-                    value_loss = 0.5 * (agent.value(mb["s"]) - mb["ret"]).pow(2).sum(-1).mean()
-                    entropy = agent.entropy(log_std)
-                    loss = (policy_loss + cfg.vf_coef * value_loss - cfg.ent_coef * entropy
-                            + cfg.bound_coef * bounds_loss(mu))
-                    for name, x in (("policy loss", policy_loss), ("value loss", value_loss)):
-                        check_finite(name, x.item(), global_step)   # before any step
-                    opt.zero_grad()
-                    loss.backward()
-                    opt.step(max_grad_norm=cfg.max_grad_norm)   # the gradient clipped, then Adam
-                    # the step's approximate KL (http://joschu.net/blog/kl-approx.html):
-                    # metrics.csv reports the last epoch's, --explain every epoch's
-                    if explain or epoch == cfg.epochs - 1:
-                        with torch.inference_mode():
-                            log_ratio = logp_new.detach() - mb["logp"]
-                            kls.append(((log_ratio.exp() - 1) - log_ratio).mean().item())
-                show("17-20", epoch=epoch + 1, epochs=cfg.epochs, minibatches=len(kls),
-                     policy_loss=policy_loss, value_loss=value_loss, entropy=entropy, kls=kls)
-            lap("PPO update (lines 15-20)")
-
-            # TRY NOT TO MODIFY: a metrics row and a progress line every iteration, a checkpoint
-            # every CHECKPOINT_EVERY iterations
-            global_step += T * N
-            files.log(global_step, episodes, dict(
-                r_i_mean=float(r_i.mean()), policy_loss=policy_loss.item(),
-                value_loss=value_loss.item(), rnd_loss=rnd_loss, entropy=entropy.item(),
-                approx_kl=float(np.mean(kls)),   # over the last epoch's minibatches
-                lr=lr, **diagnosis))
-    if stop["now"] and global_step < cfg.total_timesteps:
-        raise Interrupted(files.how_to_continue())
-    return files.out
+def box_distance(point, box):
+    """Euclidean distance from a point (x, z) to an axis-aligned box (0 inside it)."""
+    dx = max(box[0] - point[0], 0.0, point[0] - box[2])
+    dz = max(box[1] - point[1], 0.0, point[1] - box[3])
+    return math.hypot(dx, dz)
 
 
 # =============================================================================================
-# Run files: config.json, metrics.csv, checkpoints, resume, interrupts
+# Run files: config.json, metrics.csv, checkpoints, resume, interrupts (run())
 # =============================================================================================
 # Just shuttling the bookkeeping away from train(), as nanoGPT does.
 
@@ -1172,6 +1132,7 @@ METRICS = ("global_step", "wall_s", "sps", "return_mean", "ep_len_mean", "succes
            "explained_var")
 SNAPSHOTS = (25, 50, 75)  # percent of training at which a copy of model.pt is kept
 CHECKPOINT_EVERY = 50     # iterations between two writes of model.pt (also at the end)
+PARTS = ("agent", "rnd", "opt", "rnd_opt", "obs_norm", "r_e_norm", "r_i_norm")   # of state
 
 
 class RunError(Exception):
@@ -1186,27 +1147,91 @@ RUN_FILES = ("config.json", "metrics.csv", "model.pt", "model_*pct.pt", "model_s
              "curves.png", "eval.json", "trajectories.png", "episode.gif")   # what --overwrite removes
 
 
+def run(cfg, resume=None, overwrite=False, quiet=False):
+    """Trains cfg with train() (Algorithm 1) and keeps its records in the run directory, which
+    it returns: config.json, a metrics.csv row per iteration, model.pt every CHECKPOINT_EVERY
+    iterations and at the end, curves.png. `resume` is a model.pt whose run goes on, in its
+    own directory. A new run refuses a directory that holds a run, unless `overwrite`.
+
+    Ctrl-C finishes the current iteration, saves everything and raises Interrupted, which says
+    how to continue; a NaN or inf in a loss raises FloatingPointError naming it, after saving
+    the last good iteration to model.pt. A bad file or place raises RunError. Nothing is
+    written before every setting and file has been checked.
+    """
+    start = load_checkpoint(resume) if resume else None
+    if resume:
+        check_fits(start, resume)
+        cfg = dataclasses.replace(cfg, out=resume_dir(cfg, resume))
+    validate(cfg, scene_from_dict(start["scene"]) if start else None)
+    files = RunFiles(cfg, quiet)
+    files.start(resume, start, overwrite)
+    with deferred_interrupt() as stop, files:   # leaving saves model.pt (and curves.png)
+        for record in train(cfg, start):
+            files.log(record)
+            if stop["now"]:   # a first Ctrl-C: stop after the iteration it came in
+                break
+    if stop["now"] and files.step < cfg.total_timesteps:
+        raise Interrupted(files.how_to_continue())
+    return files.out
+
+
+def metrics_of(record, cfg):
+    """The metrics.csv columns of one iteration's record, but for the episode statistics."""
+    state, last = record["state"], record["updates"][-1][-1]
+    kls = []   # the steps' approximate KL (http://joschu.net/blog/kl-approx.html), last epoch
+    for step in record["updates"][-1]:
+        log_ratio = step["logp"] - step["logp_old"]
+        kls.append(((log_ratio.exp() - 1) - log_ratio).mean().item())
+    rnd_on = cfg.algo == "rnd_ppo"
+    return dict(
+        r_i_mean=float(record["r_i"].mean()), policy_loss=last["policy_loss"].item(),
+        value_loss=last["value_loss"].item(), rnd_loss=record["rnd_losses"][-1].item()
+        if record["rnd_losses"] else float("nan"), entropy=last["entropy"].item(),
+        approx_kl=float(np.mean(kls)), lr=record["lr"],
+        clip_frac=float((np.abs(record["a"]) > 1).mean()), mu_abs=record["mu"].abs().mean().item(),
+        std=record["std"].mean().item(),
+        r_e_scale=float(state["r_e_norm"].scale) if cfg.norm_r_e else 1.0,
+        r_i_scale=float(state["r_i_norm"].scale) if rnd_on else float("nan"),
+        r_e_hat_max=float(np.abs(record["r_e_hat"]).max()),
+        r_i_hat_max=float(np.abs(record["r_i_hat"]).max()),
+        explained_var=explained_variance(record["ret"].sum(-1), record["v"].sum(-1)))
+
+
+def explained_variance(ret, v):
+    """1 - Var(returns - V) / Var(returns): 1 for a perfect critic, 0 for one no better than
+    the mean, negative for a worse one."""
+    return float(1 - np.var(ret - v) / max(np.var(ret), 1e-12))
+
+
+def check_finite(record, step):
+    """A NaN or inf in a loss of the iteration that started at `step` stops training."""
+    steps = [s for epoch in record["updates"] for s in epoch]
+    for name, losses in (("RND loss", record["rnd_losses"]),
+                         ("policy loss", [s["policy_loss"] for s in steps]),
+                         ("value loss", [s["value_loss"] for s in steps])):
+        for loss in losses:
+            if not math.isfinite(loss.item()):
+                raise FloatingPointError(f"{name} is {loss.item()} at step {step:,}; "
+                                         "training stopped.")
+
+
 class RunFiles:
-    """Everything train() writes, in run_dir(cfg): config.json at the start, one metrics.csv
+    """Everything run() writes, in run_dir(cfg): config.json at the start, one metrics.csv
     row appended per iteration, model.pt every CHECKPOINT_EVERY iterations and on leaving the
     `with` block (the end, Ctrl-C, a NaN stop), model_25pct.pt ... at the iteration that passes
-    25 % ... of total_timesteps, curves.png at the end. `parts` are the objects with a
-    state_dict that a checkpoint holds."""
+    25 % ... of total_timesteps, curves.png at the end."""
 
-    def __init__(self, cfg, parts, rng, arena, quiet):
-        self.cfg, self.parts, self.rng, self.arena, self.quiet = cfg, parts, rng, arena, quiet
-        self.out = run_dir(cfg)
+    def __init__(self, cfg, quiet):
+        self.cfg, self.quiet, self.out = cfg, quiet, run_dir(cfg)
         self.metrics = os.path.join(self.out, "metrics.csv")
-        self.t0, self.wall0, self.step0, self.iteration = time.perf_counter(), 0.0, 0, 0
+        self.t0, self.wall0, self.step0, self.step, self.iteration = time.perf_counter(), 0.0, 0, 0, 0
         self.rows, self.last_good = [], None   # last_good: the last finished iteration's state
-        self.settings = dict(config=dataclasses.asdict(cfg), scene=json.loads(json.dumps(
-            dataclasses.asdict(arena.scene))))   # the scene's tuples as lists
+        self.episodes = collections.deque(maxlen=EPISODE_WINDOW)   # (return, length, reached)
+        self.settings = None
 
     def start(self, resume, ckpt, overwrite):
         """Check, then write: a fresh run refuses a directory that holds a run (unless
-        `overwrite`: then it removes RUN_FILES), a resumed one refuses to rewind its run.
-        Returns the step to go on from and the last episodes (a deque)."""
-        episodes = collections.deque(maxlen=EPISODE_WINDOW)
+        `overwrite`: then it removes RUN_FILES), a resumed one refuses to rewind its run."""
         model = snapshot_path(self.out, 100)
         if os.path.exists(self.out) and not os.path.isdir(self.out):
             raise RunError(f"the run directory {self.out!r} is a file")
@@ -1214,10 +1239,11 @@ class RunFiles:
         if resume is None and (held or os.path.exists(model)) and not overwrite:
             raise RunError(f"{self.out} already holds a run; continue it with --resume {model}"
                            ", or start it again with --overwrite")
+        scene = scene_from_dict(ckpt["scene"]) if ckpt else get_scene(self.cfg.scene)
+        self.settings = dict(config=dataclasses.asdict(self.cfg), scene=json.loads(json.dumps(
+            dataclasses.asdict(scene))))   # the scene's tuples as lists
         if ckpt is not None:
-            for name, part in self.parts.items():   # first: weights that do not fit refuse
-                load_part(part, ckpt, name, resume)
-            self.step0 = ckpt["global_step"]
+            self.step = self.step0 = ckpt["global_step"]
             if self.step0 >= self.cfg.total_timesteps:
                 raise RunError(f"{resume} is at step {self.step0:,}, at or past total_timesteps "
                                f"{self.cfg.total_timesteps:,}; give a larger --total-timesteps "
@@ -1239,17 +1265,13 @@ class RunFiles:
         write_atomic(os.path.join(self.out, "config.json"), lambda f: f.write(
             json.dumps(dataclasses.asdict(self.cfg), indent=2).encode()))
         if ckpt is not None:
-            self.rng.bit_generator.state = ckpt["rng"]
-            self.arena.rng.bit_generator.state = ckpt["arena_rng"]
-            torch.set_rng_state(ckpt["torch_rng"])
             self.wall0 = ckpt["wall_s"]
-            episodes.extend(map(tuple, ckpt["episodes"]))
+            self.episodes.extend(map(tuple, ckpt["episodes"]))
             self.rows = [r for r in held if r["global_step"] <= self.step0]
             if ckpt["config"]["total_timesteps"] != self.cfg.total_timesteps:
                 self.extend(ckpt["config"]["total_timesteps"])
         write_atomic(self.metrics, lambda f: f.write("".join(
             map(metrics_line, [None] + self.rows)).encode()))
-        return self.step0, episodes
 
     def extend(self, old_total):
         """A resumed run with a new total_timesteps goes on as if it had been planned that long:
@@ -1267,24 +1289,27 @@ class RunFiles:
             print(f"extending the run from {old_total:,} to {self.cfg.total_timesteps:,} steps: "
                   f"{lr}the snapshots of the old length are now model_step<step>.pt", flush=True)
 
-    def log(self, global_step, episodes, stats):
+    def log(self, record):
         """One iteration done: a metrics row, maybe a progress line, checkpoints when due."""
+        global_step = record["global_step"]
+        check_finite(record, self.step)
+        self.episodes.extend(record["episodes"])
         elapsed = time.perf_counter() - self.t0
-        ep = np.array(episodes, dtype=float).reshape(-1, 3)
+        ep = np.array(self.episodes, dtype=float).reshape(-1, 3)
         row = dict(global_step=global_step, wall_s=self.wall0 + elapsed,
                    sps=(global_step - self.step0) / elapsed,
                    return_mean=ep[:, 0].mean() if len(ep) else float("nan"),
                    ep_len_mean=ep[:, 1].mean() if len(ep) else float("nan"),
                    success_rate=ep[:, 2].mean() if len(ep) else float("nan"),
-                   episodes=len(ep), **stats)
-        before = self.rows[-1]["global_step"] if self.rows else self.step0
+                   episodes=len(ep), **metrics_of(record, self.cfg))
+        before, self.step = self.step, global_step
         self.rows.append(row)
         try:
             with open(self.metrics, "a") as f:
                 f.write(metrics_line(row))
         except OSError as e:
             raise RunError(f"cannot write {self.metrics}: {e.strerror}") from None
-        self.last_good = self.checkpoint(global_step, row["wall_s"], episodes)
+        self.last_good = self.checkpoint(record["state"], global_step, row["wall_s"])
         self.iteration += 1
         if self.iteration % CHECKPOINT_EVERY == 0:
             self.save(snapshot_path(self.out, 100))
@@ -1295,13 +1320,14 @@ class RunFiles:
                                global_step >= self.cfg.total_timesteps):
             print(progress_line(row, self.cfg.total_timesteps), flush=True)
 
-    def checkpoint(self, global_step, wall_s, episodes):
+    def checkpoint(self, state, global_step, wall_s):
         """model.pt's content: only tensors, numbers, strings, lists and dicts (weights_only),
         as a copy that training will not change: the parts' tensors cloned, the rest built new
         (the settings, which never change, once per run)."""
-        ckpt = {name: cloned(part.state_dict()) for name, part in self.parts.items()}
-        ckpt.update(global_step=global_step, wall_s=wall_s, episodes=list(map(list, episodes)),
-                    rng=self.rng.bit_generator.state, arena_rng=self.arena.rng.bit_generator.state,
+        ckpt = {name: cloned(state_of(state[name])) for name in PARTS}
+        ckpt.update(global_step=global_step, wall_s=wall_s, episodes=list(map(list, self.episodes)),
+                    rng=state["rng"].bit_generator.state,
+                    arena_rng=state["arena"].rng.bit_generator.state,
                     torch_rng=torch.get_rng_state(), **self.settings)
         return ckpt
 
@@ -1321,7 +1347,7 @@ class RunFiles:
         return self
 
     def __exit__(self, kind, error, traceback):
-        """Leaving train()'s loop: save the last finished iteration, whatever happened."""
+        """Leaving run()'s loop: save the last finished iteration, whatever happened."""
         if self.last_good is not None:
             self.save(snapshot_path(self.out, 100))
         if kind is None:
@@ -1337,21 +1363,45 @@ class RunFiles:
         return False
 
 
+def state_of(part):
+    """A part of train()'s state as tensors and numbers: a network's or Adam's state_dict, a
+    normaliser's statistics."""
+    if hasattr(part, "var"):   # a RunningMeanStd
+        return {"mean": torch.as_tensor(part.mean), "var": torch.as_tensor(part.var),
+                "count": float(part.count)}
+    if hasattr(part, "rms"):   # a RewardNormaliser
+        return {"ret": torch.as_tensor(part.ret), "rms": state_of(part.rms)}
+    return part.state_dict()
+
+
+def load_state(part, state):
+    """The inverse of state_of(part): a ValueError if the state does not fit."""
+    if hasattr(part, "var"):
+        if state["mean"].shape != part.mean.shape or state["var"].shape != part.mean.shape:
+            raise ValueError(f"shape {tuple(state['mean'].shape)}, not {part.mean.shape}")
+        part.mean, part.var = state["mean"].numpy(), state["var"].numpy()
+        part.count, part._std = float(state["count"]), None
+    elif hasattr(part, "rms"):
+        if state["ret"].shape != part.ret.shape:
+            raise ValueError(f"{tuple(state['ret'].shape)} returns, not {part.ret.shape}")
+        part.ret = state["ret"].numpy()
+        load_state(part.rms, state["rms"])
+    else:
+        part.load_state_dict(state)
+
+
+def restore(state, ckpt):
+    """train()'s state as the checkpoint `ckpt` holds it; returns its step."""
+    for name in PARTS:
+        load_state(state[name], ckpt[name])
+    state["rng"].bit_generator.state = ckpt["rng"]
+    state["arena"].rng.bit_generator.state = ckpt["arena_rng"]
+    torch.set_rng_state(ckpt["torch_rng"])
+    return ckpt["global_step"]
+
+
 def run_dir(cfg):
     return cfg.out or os.path.join("runs", f"{cfg.scene}__{cfg.algo}__s{cfg.seed}")
-
-
-class Stopwatch:
-    """Seconds spent per phase of training, for --benchmark: lap(name) books the time since the
-    previous lap to `name`."""
-
-    def __init__(self):
-        self.seconds, self.last = collections.defaultdict(float), time.perf_counter()
-
-    def lap(self, name):
-        now = time.perf_counter()
-        self.seconds[name] += now - self.last
-        self.last = now
 
 
 def cloned(x):
@@ -1386,8 +1436,7 @@ def snapshot_path(out, pct):
     return os.path.join(out, "model.pt" if pct == 100 else f"model_{pct}pct.pt")
 
 
-CHECKPOINT_KEYS = ("agent", "rnd", "opt", "rnd_opt", "obs_rms", "r_e_norm", "r_i_norm",
-                   "global_step", "wall_s", "episodes", "config", "scene", "rng",
+CHECKPOINT_KEYS = PARTS + ("global_step", "wall_s", "episodes", "config", "scene", "rng",
                    "arena_rng", "torch_rng")
 
 
@@ -1409,17 +1458,29 @@ def load_checkpoint(path, device="cpu"):
         raise RunError(f"{path} has settings this program does not know: "
                        f"{', '.join(sorted(unknown))}")
     try:
-        validate(Config(**ckpt["config"]), scene_from_dict(ckpt["scene"]))
+        cfg = validate(Config(**ckpt["config"]), scene_from_dict(ckpt["scene"]))
     except (TypeError, ValueError) as e:
         raise RunError(f"{path} holds a layout or settings that are not valid "
                        f"({' '.join(str(e).split())})") from None
     return ckpt
 
 
+def check_fits(ckpt, path):
+    """Refuse a checkpoint whose parts do not fit its settings, before train() loads them."""
+    cfg = Config(**ckpt["config"])
+    agent, rnd = make_networks(cfg)
+    parts = dict(agent=agent, rnd=rnd, opt=Adam(agent.parameters(), 0.0),
+                 rnd_opt=Adam(rnd.f_hat.parameters(), 0.0), obs_norm=RunningMeanStd(OBS_DIM),
+                 r_e_norm=RewardNormaliser(cfg.num_envs, 0.0),
+                 r_i_norm=RewardNormaliser(cfg.num_envs, 0.0))
+    for name, part in parts.items():
+        load_part(part, ckpt, name, path)
+
+
 def load_part(part, ckpt, name, path):
-    """part.load_state_dict(ckpt[name]), refused on one line if it does not fit."""
+    """load_state(part, ckpt[name]), refused on one line if it does not fit."""
     try:
-        part.load_state_dict(ckpt[name])
+        load_state(part, ckpt[name])
     except (RuntimeError, KeyError, TypeError, ValueError, AttributeError) as e:
         raise RunError(f"{path}: its {name} does not fit its settings ({first_line(e)})") \
             from None
@@ -1471,12 +1532,6 @@ def solved_at(rows, threshold=SOLVED_RETURN):
     return None
 
 
-def check_finite(name, value, step):
-    if not math.isfinite(value):
-        raise FloatingPointError(f"{name} is {value} at step {step:,}; training stopped.")
-    return value
-
-
 @contextlib.contextmanager
 def deferred_interrupt():
     """Inside, a first Ctrl-C only sets flag["now"], so that training finishes its iteration,
@@ -1507,7 +1562,6 @@ def progress_line(row, total):
                    f"ETA {eta:4.0f} s")
 
 
-# =============================================================================================
 # Evaluation and figures: the deterministic policy, the paper's Figs. 1 and 3-8
 # =============================================================================================
 
@@ -1515,10 +1569,10 @@ def load_policy(path):
     """A trained model.pt: (config, scene, actor-critic, RND, observation normaliser)."""
     ckpt = load_checkpoint(path)
     cfg = Config(**ckpt["config"])
-    (agent, rnd), obs_rms = make_networks(cfg), RunningMeanStd(OBS_DIM)
-    for name, part in dict(agent=agent, rnd=rnd, obs_rms=obs_rms).items():
+    (agent, rnd), obs_norm = make_networks(cfg), RunningMeanStd(OBS_DIM)
+    for name, part in dict(agent=agent, rnd=rnd, obs_norm=obs_norm).items():
         load_part(part, ckpt, name, path)
-    return cfg, scene_from_dict(ckpt["scene"]), agent, rnd, obs_rms
+    return cfg, scene_from_dict(ckpt["scene"]), agent, rnd, obs_norm
 
 
 def evaluate(model_path, episodes=100, render=None, seed=0):
@@ -1526,14 +1580,14 @@ def evaluate(model_path, episodes=100, render=None, seed=0):
     the saved observation normalisation. Returns a dict: success_rate, mean_steps (to the
     target, over the successful episodes), paths (one (steps, 2) array per episode), success
     (a boolean per episode) and scene. `render` is a PNG path for a top view of the paths."""
-    cfg, scene, agent, _, obs_rms = load_policy(model_path)
+    cfg, scene, agent, _, obs_norm = load_policy(model_path)
     arena = AGVArena(scene, episodes, seed=seed)
     obs, _ = arena.reset()
     paths, running = [[p] for p in arena.positions], np.ones(episodes, bool)
     success, length = np.zeros(episodes, bool), np.zeros(episodes, int)
     while running.any():
         with torch.inference_mode():
-            mean = agent.actor(torch.as_tensor(obs_rms.normalise(obs))).numpy()
+            mean = agent.actor(torch.as_tensor(obs_norm.normalise(obs))).numpy()
         obs, _, term, trunc, info = arena.step(mean)
         final = info["final_obs"]
         for i in np.flatnonzero(running):
@@ -1555,7 +1609,7 @@ def novelty(model_path, grid=40):
     the first target spot in view), with a checkpoint's RND and normaliser: where it is still
     curious. Returns (xs, zs, r_i, scene): the grid's x and z, r_i of shape (grid, grid) with
     NaN inside shelves, and the checkpoint's scene."""
-    _, scene, _, rnd, obs_rms = load_policy(model_path)
+    _, scene, _, rnd, obs_norm = load_policy(model_path)
     h = scene.side / 2 - AGV_RADIUS
     xs = zs = np.linspace(-h, h, grid)
     points = np.array([(x, z) for z in zs for x in xs])
@@ -1565,7 +1619,7 @@ def novelty(model_path, grid=40):
     for body, origin, p in zip(arena.bodies, arena.origins, points):
         body.position = tuple(origin + p)
     with torch.inference_mode():
-        r_i = rnd.r_i(torch.as_tensor(obs_rms.normalise(arena._observe(np.arange(len(points)))))
+        r_i = rnd.r_i(torch.as_tensor(obs_norm.normalise(arena._observe(np.arange(len(points)))))
                       ).numpy()
     inside = np.array([min(box_distance(p, s) for s in scene.shelves) < AGV_RADIUS
                        if scene.shelves else False for p in points])
@@ -1651,7 +1705,7 @@ def record_episodes(model_path, episodes=1, seed=0):
     a list per episode of dicts with the AGV position, heading, target, the 17 rays (what each
     hit and how far), the return so far and, for an RND-PPO model, Eq. (3)'s r_i of the
     observation (None for PPO, whose predictor never trained)."""
-    cfg, scene, agent, rnd, obs_rms = load_policy(model_path)
+    cfg, scene, agent, rnd, obs_norm = load_policy(model_path)
     arena, recorded = AGVArena(scene, 1, seed=seed), []
 
     def view(o, ret, done, heading):
@@ -1659,7 +1713,7 @@ def record_episodes(model_path, episodes=1, seed=0):
         if vel @ vel > HEADING_MIN_SPEED ** 2:   # the arena's rule for the sensors' heading
             heading = math.atan2(vel[1], vel[0])
         with torch.inference_mode():
-            r_i = rnd.r_i(torch.as_tensor(obs_rms.normalise(o))).item() \
+            r_i = rnd.r_i(torch.as_tensor(obs_norm.normalise(o))).item() \
                 if cfg.algo == "rnd_ppo" else None
         return dict(pos=o[0, [0, 2]], target=o[0, [3, 5]], heading=heading, ret=ret, done=done,
                     hit=rays[:, :3].argmax(1), dist=rays[:, 3] * scene.ray_length, r_i=r_i)
@@ -1669,7 +1723,7 @@ def record_episodes(model_path, episodes=1, seed=0):
         frames = [view(obs, 0.0, False, math.pi / 2)]
         while not frames[-1]["done"]:
             with torch.inference_mode():
-                mean = agent.actor(torch.as_tensor(obs_rms.normalise(obs))).numpy()
+                mean = agent.actor(torch.as_tensor(obs_norm.normalise(obs))).numpy()
             obs, reward, term, trunc, info = arena.step(mean)   # obs: the next step's, or the
             frames.append(view(info["final_obs"], frames[-1]["ret"] + float(reward[0]),  # next
                                bool(term[0] or trunc[0]), frames[-1]["heading"]))     # episode's
@@ -1837,7 +1891,7 @@ STUDY_SEEDS = 5           # the README's study: seeds 1-5
 def study_tag(cfg):
     """'' for the study's own settings (the defaults, STUDY_STEPS steps), else the settings that
     differ, e.g. '__beta2.0': a study with other settings keeps its runs and figures apart."""
-    reference = Config(total_timesteps=STUDY_STEPS)
+    reference = Config(algo=cfg.algo, total_timesteps=STUDY_STEPS)
     return "".join(f"__{f.name}{getattr(cfg, f.name)}" for f in dataclasses.fields(Config)
                    if f.name not in ("scene", "algo", "seed", "out")
                    and getattr(cfg, f.name) != getattr(reference, f.name))
@@ -1851,9 +1905,15 @@ def figure_tag(cfg, seeds):
 
 def study_runs(cfg, scene, seeds):
     """The configs of one study: both algorithms on seeds 1..seeds, all else as in cfg."""
-    return {algo: [dataclasses.replace(cfg, scene=scene, algo=algo, seed=k, out=os.path.join(
+    return {algo: [dataclasses.replace(for_algo(cfg, algo), scene=scene, seed=k, out=os.path.join(
         "runs", f"{scene}__{algo}__s{k}{study_tag(cfg)}")) for k in range(1, seeds + 1)]
         for algo in ALGOS}
+
+
+def for_algo(cfg, algo):
+    """cfg for `algo`: where cfg holds its own algorithm's default (ALGO_DEFAULTS), algo's."""
+    own = {k: v[algo] for k, v in ALGO_DEFAULTS.items() if getattr(cfg, k) == v[cfg.algo]}
+    return dataclasses.replace(cfg, algo=algo, **own)
 
 
 def run_status(cfg):
@@ -1882,7 +1942,7 @@ def evaluation(out, episodes=100):
 
 
 def study_worker(stop):
-    """A process of the study's pool. Ctrl-C reaches every process: train() handles it itself
+    """A process of the study's pool. Ctrl-C reaches every process: run() handles it itself
     (finish the iteration, save), and `stop` tells the runs still queued not to start."""
     global STUDY_STOP
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -1894,8 +1954,8 @@ def study_job(cfg):
         return
     model = snapshot_path(run_dir(cfg), 100)
     try:   # a "new" run replaces only a folder with no model.pt: nothing there to continue
-        out = train(cfg, resume=model if run_status(cfg) == "partial" else None,
-                    overwrite=not os.path.exists(model), quiet=True)
+        out = run(cfg, resume=model if run_status(cfg) == "partial" else None,
+                  overwrite=not os.path.exists(model), quiet=True)
     except Interrupted:   # saved; the study's next call resumes it
         return
     evaluation(out)
@@ -2002,7 +2062,7 @@ def write_readme_results(markdown, readme="README.md"):
 
 
 # =============================================================================================
-# Benchmark
+# Benchmark (--benchmark)
 # =============================================================================================
 
 def benchmark_env(scene, num_envs, decisions=300, seed=0):
@@ -2016,6 +2076,59 @@ def benchmark_env(scene, num_envs, decisions=300, seed=0):
     return decisions * num_envs / (time.perf_counter() - start)
 
 
+# what --benchmark times: each function's own time, without that of the timed ones it calls
+PHASES = {"env: physics": (AGVArena, "step"), "env: rays and observation": (AGVArena, "_observe"),
+          "policy (line 5)": ("collect",), "predictor (lines 7-12)": ("train_predictor",),
+          "PPO update (lines 17-20)": ("ppo_update",), "run files": (RunFiles, "log")}
+
+
+def timed_run(cfg):
+    """Steps/s of a run() of cfg and the seconds of each phase of its iterations (the loop,
+    from the first collect() to the last log(): "start-up" is what comes before), found by
+    wrapping the phases' functions: nothing inside train() knows it is timed."""
+    module, seconds, stack, clock = sys.modules[__name__], collections.defaultdict(float), [], {}
+
+    def wrap(phase, real):
+        def timed(*args, **kw):
+            if phase == "policy (line 5)" and "loop" not in clock:   # the first iteration
+                clock["loop"] = time.perf_counter()
+                seconds.clear()
+            stack.append(0.0)
+            start = time.perf_counter()
+            try:
+                return real(*args, **kw)
+            finally:
+                spent, inner = time.perf_counter() - start, stack.pop()
+                seconds[phase] += spent - inner
+                if stack:
+                    stack[-1] += spent
+                clock["end"] = time.perf_counter()
+        return timed
+    owners = {phase: (module, *where) if len(where) == 1 else where for phase, where in
+              PHASES.items()}
+    real = {phase: getattr(*where) for phase, where in owners.items()}
+    with tempfile.TemporaryDirectory() as out:
+        begin = time.perf_counter()
+        try:
+            for phase, (owner, name) in owners.items():
+                setattr(owner, name, wrap(phase, real[phase]))
+            run(dataclasses.replace(cfg, out=out), quiet=True)
+        finally:
+            for phase, (owner, name) in owners.items():
+                setattr(owner, name, real[phase])
+        sps = read_metrics(os.path.join(out, "metrics.csv"))[-1]["sps"]
+    seconds["other lines (6, 13-16)"] = clock["end"] - clock["loop"] - sum(seconds.values())
+    seconds["start-up"] = clock["loop"] - begin
+    return sps, seconds
+
+
+def plain_sps(cfg):
+    """Steps/s of a run() of cfg, nothing timed inside."""
+    with tempfile.TemporaryDirectory() as out:
+        run(dataclasses.replace(cfg, out=out), quiet=True)
+        return read_metrics(os.path.join(out, "metrics.csv"))[-1]["sps"]
+
+
 def benchmark(cfg, train_steps=51_200):
     """--benchmark: env steps/s at 1, 16 and 64 envs; where one training iteration's time goes
     for both algorithms with the given settings; training steps/s at 16, 32 and 64 envs with
@@ -2027,35 +2140,12 @@ def benchmark(cfg, train_steps=51_200):
     for n in (1, 16, 64):
         print(f"  env    {cfg.scene}, num_envs={n:3d}, random actions: "
               f"{benchmark_env(cfg.scene, n):9,.0f} env-steps/s")
-
-    def timed(run_cfg):
-        """Steps/s of a train() call and the seconds of each of its phases."""
-        clock, rays, observe = Stopwatch(), [0.0], AGVArena._observe
-
-        def timed_observe(self, *args):   # splits the env's time into rays and physics
-            start = time.perf_counter()
-            result = observe(self, *args)
-            rays[0] += time.perf_counter() - start
-            return result
-        with tempfile.TemporaryDirectory() as out:
-            AGVArena._observe = timed_observe
-            try:
-                train(dataclasses.replace(run_cfg, total_timesteps=train_steps, out=out),
-                      quiet=True, stopwatch=clock)
-            finally:
-                AGVArena._observe = observe
-            sps = read_metrics(os.path.join(out, "metrics.csv"))[-1]["sps"]
-        seconds = dict(clock.seconds)
-        seconds["env: physics"] = seconds.pop("env") - rays[0]
-        seconds["env: rays and observation"] = rays[0]
-        return sps, seconds
-
+    cfg = dataclasses.replace(cfg, total_timesteps=train_steps)
     iterations = math.ceil((train_steps - cfg.warmup_steps) / (cfg.num_envs * cfg.num_steps))
     print(f"\none iteration ({cfg.num_envs} envs x {cfg.num_steps} decisions), the mean of "
-          f"{iterations} in a {train_steps:,}-step train() on {cfg.scene}:")
-    results = {algo: timed(dataclasses.replace(cfg, algo=algo)) for algo in ("rnd_ppo", "ppo")}
-    phases = ["env: physics", "env: rays and observation", "policy forward",
-              "RND and normalisers (lines 6-14)", "PPO update (lines 15-20)", "bookkeeping"]
+          f"{iterations} in a {train_steps:,}-step run on {cfg.scene}:")
+    results = {algo: timed_run(for_algo(cfg, algo)) for algo in ("rnd_ppo", "ppo")}
+    phases = list(PHASES) + ["other lines (6, 13-16)"]
     print(f"  {'phase':34s}" + "".join(f"{algo:>20s}" for algo in results))
     for phase in phases + ["start-up"]:
         cells = []
@@ -2066,20 +2156,20 @@ def benchmark(cfg, train_steps=51_200):
             cells.append(f"{ms:8.1f} ms {share:>6s}")
         print(f"  {phase + (' (once)' if phase == 'start-up' else ''):34s}" + "".join(
             f"{c:>20s}" for c in cells))
-    print(f"  {'training steps/s':34s}" + "".join(f"{sps:17,.0f}   " for sps, _ in
-                                                  results.values()))
+    print(f"  {'training steps/s (timed)':34s}" + "".join(f"{sps:17,.0f}   " for sps, _ in
+                                                          results.values()))
     steps = cfg.num_envs * cfg.num_steps
-    print(f"\ntraining steps/s at {steps} decisions per iteration:")
+    print(f"\ntraining steps/s at {steps} decisions per iteration, nothing timed inside:")
     for n in (16, 32, 64):
         if steps % n == 0:
-            row = [timed(dataclasses.replace(cfg, algo=algo, num_envs=n, num_steps=steps // n))[0]
-                   for algo in ("rnd_ppo", "ppo")]
+            row = [plain_sps(dataclasses.replace(for_algo(cfg, algo), num_envs=n,
+                                                 num_steps=steps // n)) for algo in ALGOS[::-1]]
             print(f"  num_envs {n:3d} x num_steps {steps // n:3d}: rnd_ppo {row[0]:8,.0f}, "
                   f"ppo {row[1]:8,.0f}")
 
 
 # =============================================================================================
-# Explain: Algorithm 1 shown as it runs (--explain)
+# Explain: Algorithm 1 shown as it runs (--explain), from the first iteration's record
 # =============================================================================================
 
 def stats(x):
@@ -2087,93 +2177,100 @@ def stats(x):
     return f"mean {x.mean():.3g}, std {x.std():.3g}, min {x.min():.3g}, max {x.max():.3g}"
 
 
-def explain_line(line, **v):
-    """The lines --explain prints for one pseudocode line, from the values train() shows."""
-    if line == "1-3":
-        size = lambda net: f"{sum(p.numel() for p in net.parameters()):,} parameters"
-        cap = v["agent"].log_std_max
-        return [f"theta: actor {size(v['agent'].actor)} and a log-std per force (std " +
-                (f"capped at {math.exp(cap):g})," if cap < math.inf else "not capped),"),
-                f"       critic {size(v['agent'].critic)}",
-                f"phi (f, fixed) and phi_hat (f_hat, trained): {size(v['rnd'].f)} each"]
-    if line == "warm-up":
-        std = np.sqrt(v["obs_rms"].var)
-        return [f"{v['steps']:,} random decisions set the observation normaliser:",
-                f"position x mean {v['obs_rms'].mean[0]:.2f} std {std[0]:.2f}, z mean "
-                f"{v['obs_rms'].mean[2]:.2f} std {std[2]:.2f}",
-                f"Line 4: for m = 1 to M (here M = 1: this is iteration 1)"]
-    if line == "5":
-        a, r_e = v["a"], v["r_e"]
-        return [f"T_m, (T, N, ...): s_t {v['s'].shape}, s_t+1 {v['s_next'].shape}, "
-                f"a_t {a.shape}, r_e {r_e.shape}",
-                f"a_t: {stats(a)}; {np.mean(np.abs(a) > 1):.0%} outside [-1, 1] (the env clips)",
-                f"r_e: {np.sum(r_e < 0):,} x {r_e.min():.4g} (Eq. 2's step penalty), "
-                f"{np.sum(r_e > 0)} x +{R_GOAL:g} (target touched)",
-                f"{v['done'].sum()} episodes ended, {v['terminated'].sum()} of them at the target"]
-    if line == "6":
-        rms = v["obs_rms"]
-        return [f"over {rms.count:,.0f} observations now: position x mean {rms.mean[0]:.2f} "
-                f"std {np.sqrt(rms.var[0]):.2f}, ray 0 distance mean {rms.mean[11]:.2f} std "
-                f"{np.sqrt(rms.var[11]):.2f}"]
-    if line == "7-12":
-        if v["rnd"] is None:
-            return ["PPO: no intrinsic reward, the predictor is not trained (r_i = 0)"]
+def explain_lines(record, cfg, total):
+    """(heading, the pseudocode line in our words, what it produced) for each block of
+    Algorithm 1 in one iteration's record of a run of `total` steps."""
+    state, H = record["state"], record["ret"].shape[-1]
+    agent, rnd, obs_norm = state["agent"], state["rnd"], state["obs_norm"]
+    size = lambda net: f"{sum(p.numel() for p in net.parameters()):,} parameters"
+    std = np.sqrt(obs_norm.var)
+    rnd_on, T, N = cfg.algo == "rnd_ppo", cfg.num_steps, cfg.num_envs
+    a, r_e, v = record["a"], record["r_e"], record["v"]
+    yield "Lines 1-3", "initialise the policy and critic theta, RND's target phi and predictor " \
+        "phi_hat", [
+            f"theta: actor {size(agent.actor)} and a log-std per force (std " + (
+                f"capped at {math.exp(agent.log_std_max):g})," if agent.log_std_max < math.inf
+                else "not capped),"),
+            f"       critic {size(agent.critic)}, {H} value head" + "s" * (H > 1),
+            f"phi (f, fixed) and phi_hat (f_hat, trained): {size(rnd.f)} each"]
+    yield "warm-up", "before line 4, random decisions set the observation statistics (RND's " \
+        "recipe)", [f"{math.ceil(cfg.warmup_steps / N) * N:,} decisions, so that the first "
+                       "s_t of line 5 is normalised too"]
+    yield "Line 4", "for m = 1 to M", [
+        f"M = ({total:,} steps - {cfg.warmup_steps:,} of warm-up) / (N = {N} envs x T = {T} "
+        f"decisions) = {math.ceil((total - cfg.warmup_steps) / (N * T)):,}; here M = 1"]
+    yield "Line 5", "collect T_m = {s_t, s_t+1, a_t, r_e_t} by running pi_theta", [
+        f"T_m, (T, N, ...): s_t {record['s_hat'].shape}, s_t+1 {record['s_next'].shape}, "
+        f"a_t {a.shape}, r_e {r_e.shape}",
+        f"a_t: {stats(a)}; {np.mean(np.abs(a) > 1):.0%} outside [-1, 1] (the env clips)",
+        f"r_e: {np.sum(r_e < 0):,} x {r_e.min():.4g} (Eq. 2's step penalty), "
+        f"{np.sum(r_e > 0)} x +{R_GOAL:g} (target touched)",
+        f"{record['done'].sum()} episodes ended, {record['terminated'].sum()} of them at the "
+        "target"]
+    yield "Line 6", "update the observation normalisation parameters with T_m", [
+        f"over {obs_norm.count:,.0f} observations now: position x mean {obs_norm.mean[0]:.2f} "
+        f"std {std[0]:.2f}, ray 0 distance mean {obs_norm.mean[11]:.2f} std {std[11]:.2f}"]
+    if rnd_on:
         with torch.inference_mode():
-            after = v["rnd"].r_i(v["s_next_norm"]).numpy()
-        return [f"r_i, Eq. (3), on s_t+1:             {stats(v['r_i'])}",
-                f"after N_pre = {v['n_pre']} Adam steps of f_hat: {stats(after)}"]
-    if line == "13-14":
-        return [f"r_i_hat = r_i / {float(v['r_i_scale']):.4g}: {stats(v['r_i_hat'])}" if
-                v["rnd_on"] else "r_i_hat = 0 (PPO)",
-                f"r_e_hat = r_e / {float(v['r_e_scale']):.4g}: {stats(v['r_e_hat'])}" if
-                v["r_e_scale"] else "r_e_hat = r_e, not rescaled (--norm-r-e: as the paper)",
-                "(a scale is the running std of that reward's discounted return)"]
-    if line == "15":
-        return [f"r = {v['alpha']:g} r_e_hat + {v['beta']:g} r_i_hat:  {stats(v['r'])}"]
-    if line == "16":
-        ret, val = v["ret"].sum(-1), v["v"].sum(-1)   # two value heads: their sum, r's value
-        one = v["ret"].shape[-1] == 1
-        heads = [] if one else [
-            f"  of which r_e's head (gamma {v['gamma']:g}): {stats(v['ret'][..., 0])}",
-            f"  and r_i's head (gamma {v['gamma_i']:g}, runs on past episode ends): "
-            f"{stats(v['ret'][..., 1])}"]
-        of = f"gamma {v['gamma']:g}" if one else "r_e's + r_i's"
-        return [f"advantages A_t (GAE, {of}):  {stats(v['adv'])}",
-                f"returns A_t + V(s_t): {stats(ret)}"] + heads + [
-                f"the critic's V(s_t) explains {explained_variance(ret, val):.0%} of "
-                "the returns' variance"]
-    if line == "17-20":
-        return [f"epoch {v['epoch']}/{v['epochs']} ({v['minibatches']} minibatches), the last's "
-                f"policy loss {v['policy_loss'].item():+.4f}, value loss "
-                f"{v['value_loss'].item():.3g},", f"  entropy {v['entropy'].item():.3f}, "
-                f"approx KL (mean over the epoch) {np.mean(v['kls']):.2e}"]
-    raise ValueError(f"no explanation for line {line}")
-
-
-TITLES = {"1-3": "initialise theta, phi, phi_hat", "warm-up": "observation statistics (RND's "
-          "recipe, before line 4)", "5": "collect T_m with pi_theta", "6": "update the "
-          "observation normalisation", "7-12": "intrinsic reward and predictor training",
-          "13-14": "normalise r_i and r_e", "15": "total reward", "16": "advantages with the "
-          "value", "17-20": "E epochs of minibatches of B, Eq. (6) with Adam"}
+            after = rnd.r_i(torch.as_tensor(obs_norm.normalise(record["s_next"]))).numpy()
+        text = [f"r_i, Eq. (3), on s_t+1:             {stats(record['r_i'])}",
+                f"after N_pre = {cfg.n_pre} Adam steps of f_hat: {stats(after)}"]
+    else:
+        text = ["PPO: no intrinsic reward, the predictor is not trained (r_i = 0)"]
+    yield "Lines 7-12", "for N_pre steps: r_i = ||f_hat(s_t+1) - f(s_t+1)||^2 (Eq. 3), and " \
+        "an Adam step of phi_hat on a minibatch's mean r_i", text
+    yield "Lines 13-14", "normalise r_i and r_e", [
+        f"r_i_hat = r_i / {float(state['r_i_norm'].scale):.4g}: {stats(record['r_i_hat'])}"
+        if rnd_on else "r_i_hat = 0 (PPO)",
+        f"r_e_hat = r_e / {float(state['r_e_norm'].scale):.4g}: {stats(record['r_e_hat'])}"
+        if cfg.norm_r_e else "r_e_hat = r_e, not rescaled (--norm-r-e: as the paper)",
+        "(a scale is the running std of that reward's discounted return)"]
+    beta = cfg.beta if rnd_on else 0.0
+    if H == 1:
+        text = [f"r = {cfg.alpha:g} r_e_hat + {beta:g} r_i_hat:  {stats(record['r'])}"]
+    else:
+        text = ["with two value heads the sum is taken over the advantages (line 16):",
+                f"  A_t = A_e of {cfg.alpha:g} r_e_hat (value head V_e) + A_i of {beta:g} "
+                "r_i_hat (value head V_i)"]
+    yield "Line 15", "total reward r = alpha r_e_hat + beta r_i_hat", text
+    ret, heads = record["ret"], []
+    if H == 2:
+        heads = [f"  A_e (gamma {cfg.gamma:g}, ends with the episode): "
+                 f"{stats(ret[..., 0] - v[..., 0])}",
+                 f"  A_i (gamma_i {cfg.gamma_i:g}, runs on past episode ends): "
+                 f"{stats(ret[..., 1] - v[..., 1])}"]
+    ev = explained_variance(ret.sum(-1), v.sum(-1))
+    yield "Line 16", "advantages A_t with the value V (GAE)", [
+        f"advantages A_t: {stats(record['adv'])}"] + heads + [
+        f"returns A_t + V(s_t): {stats(ret.sum(-1))}",
+        f"V(s_t) explains {ev:.0%} of the returns' variance (100 %: it predicts them; 0: no "
+        "better than their mean)"]
+    text, eps = [], cfg.clip_eps
+    clipped = lambda ratio: ((ratio - 1).abs() > eps).float().mean().item()
+    for k, steps in enumerate(record["updates"], 1):
+        log_ratio = torch.cat([s["logp"] - s["logp_old"] for s in steps])
+        ratio, kl = log_ratio.exp(), ((log_ratio.exp() - 1) - log_ratio).mean().item()
+        text += [f"epoch {k}/{cfg.epochs} ({len(steps)} minibatches), the last's policy loss "
+                 f"{steps[-1]['policy_loss'].item():+.4f}, value loss "
+                 f"{steps[-1]['value_loss'].item():.3g}, entropy {steps[-1]['entropy'].item():.3f}",
+                 f"  ratio pi/pi_old (Eq. 5) in [{ratio.min().item():.3f}, "
+                 f"{ratio.max().item():.3f}]; {clipped(ratio):.1%} outside [{1 - eps:g}, "
+                 f"{1 + eps:g}], where Eq. (6) clips it; approx KL {kl:.2e}"]
+    yield "Lines 17-20", "for E epochs, each minibatch of B: maximise L(theta) of Eq. (6) " \
+        "with Adam", text
 
 
 def explain(cfg):
-    """--explain: one iteration of Algorithm 1, printed line by line; nothing is kept."""
+    """--explain: one iteration of Algorithm 1, printed line by line; writes nothing."""
+    total = validate(cfg).total_timesteps
     cfg = validate(dataclasses.replace(cfg, total_timesteps=math.ceil(
         cfg.warmup_steps / cfg.num_envs) * cfg.num_envs + cfg.num_envs * cfg.num_steps))
     print(f"Algorithm 1, one iteration: {cfg.scene}, {cfg.algo}, seed {cfg.seed}, "
           f"T = {cfg.num_steps} decisions x N = {cfg.num_envs} envs")
-    seen = set()
-
-    def show(line, **values):
-        head = ("Lines " if "-" in line else "Line ") + line if line[0].isdigit() else line
-        if line not in seen:
-            print(f"\n{head}: {TITLES[line]}")
-            seen.add(line)
-        for text in explain_line(line, **values):
-            print("  " + text)
-    with tempfile.TemporaryDirectory() as tmp:   # the run's files go, with the folder
-        train(dataclasses.replace(cfg, out=tmp), quiet=True, explain=show)
+    for head, words, text in explain_lines(next(train(cfg)), cfg, total):
+        print(f"\n{head}: {words}")
+        for line in text:
+            print("  " + line)
 
 
 # =============================================================================================
@@ -2191,13 +2288,16 @@ EXAMPLES = """examples:
 
 
 def flag_options(field):
-    """argparse options of a Config field: the type of its default (a bool is --x/--no-x); not
-    given, it stays unset, so that --resume can tell the given flags from the saved ones."""
-    text = field.metadata["help"] + (f" ({', '.join(SCENES)})" if field.name == "scene" else "")
-    kind = {"action": argparse.BooleanOptionalAction} if isinstance(field.default, bool) else \
-        {"type": type(field.default)}
+    """argparse options of a Config field: the type of its annotation (a bool is --x/--no-x);
+    not given, it stays unset, so that --resume can tell the given flags from the saved ones."""
+    own = ALGO_DEFAULTS.get(field.name, {})
+    default = {"scene": f"simple_static; {', '.join(SCENES)}",
+               "out": "runs/<scene>__<algo>__s<seed>"}.get(field.name, field.default)
+    default = ", ".join(f"{a} {v:g}" for a, v in own.items()) if own else default
+    kind = {"action": argparse.BooleanOptionalAction} if field_type(field) is bool else \
+        {"type": field_type(field)}
     return dict(dest=field.name, default=argparse.SUPPRESS,
-                help=f"{text} (default: {field.default})", **kind)
+                help=f"{field.metadata['help']} (default: {default})", **kind)
 
 
 def build_parser():
@@ -2205,44 +2305,38 @@ def build_parser():
         description="RND-PPO for AGV path planning (arXiv 2404.12594). Trains RND-PPO (or the "
         "PPO baseline) on a warehouse scene unless another action is given.",
         epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
-    settings = parser.add_argument_group("settings of a run (the Config fields)")
-    for field in dataclasses.fields(Config):   # one flag per Config field; only given ones
-        settings.add_argument("--" + field.name.replace("_", "-"), **flag_options(field))
-    options = parser.add_argument_group("options of the actions")
-    options.add_argument("--quiet", action="store_true", help="no progress lines")
-    options.add_argument("--overwrite", action="store_true", help="let a new run replace the "
-                         "run in its directory (without it, a directory that holds a run is "
-                         "refused: --resume continues it)")
-    options.add_argument("--episodes", type=int, default=None,
-                         help="episodes for --eval (default: 100) or --gif (default: 1)")
-    options.add_argument("--render", action="store_true",
-                         help="with --eval: save a top view of the trajectories next to model.pt")
-    options.add_argument("--gif", action="store_true", help="with --eval: save episode.gif next "
-                         "to model.pt, the AGV driving and sensing (--episodes of them)")
-    options.add_argument("--seeds", type=int, default=STUDY_SEEDS,
-                         help=f"seeds per algorithm for --compare (default: {STUDY_SEEDS})")
-    options.add_argument("--jobs", type=int, default=2, help="runs trained at a time by "
-                         "--compare (default: 2, the fastest on 2 cores)")
     group = parser.add_argument_group("what to do (one of these; default: train)")
     actions = group.add_mutually_exclusive_group()
-    actions.add_argument("--resume", metavar="MODEL_PT",
-                         help="continue the run saved in this model.pt (its settings are kept; "
-                              "--total-timesteps may extend it)")
-    actions.add_argument("--eval", metavar="MODEL_PT", help="evaluate this model.pt instead of "
-                         "training: the deterministic (mean) policy")
-    actions.add_argument("--compare", action="store_true",
-                         help="the study: train ppo and rnd_ppo on seeds 1..--seeds of --scene "
-                              "(or --scene all), reusing finished runs; write figures/ and, for "
-                              "the default settings, the README's results table (default budget "
-                              f"{STUDY_STEPS:,} steps)")
+    actions.add_argument("--resume", metavar="MODEL_PT", help="continue the run of this model.pt "
+                         "(its settings; --total-timesteps may extend it)")
+    actions.add_argument("--eval", metavar="MODEL_PT", help="evaluate this model.pt's "
+                         "deterministic policy (the mean action)")
+    actions.add_argument("--compare", action="store_true", help="the study: ppo and rnd_ppo on "
+                         f"seeds 1..--seeds of --scene (or all), {STUDY_STEPS:,} steps each")
+    actions.add_argument("--explain", action="store_true", help="print what each line of "
+                         "Algorithm 1 produces in one iteration (writes nothing)")
     actions.add_argument("--benchmark", action="store_true",
-                         help="print env steps/s, where a training iteration's time goes, "
-                              "and training steps/s at 16, 32 and 64 envs, then exit")
-    actions.add_argument("--explain", action="store_true", help="run one iteration of "
-                         "Algorithm 1 and print what each pseudocode line produced, then exit "
-                         "(writes nothing)")
+                         help="env and training steps/s, and where an iteration's time goes")
     actions.add_argument("--plot-scenes", action="store_true",
-                         help="write figures/scene_<name>.png for every scene, then exit")
+                         help="write figures/scene_<name>.png for every scene")
+    group.add_argument("--quiet", action="store_true", help="no progress lines")
+    group.add_argument("--overwrite", action="store_true",
+                       help="let a new run replace the run in its directory")
+    group.add_argument("--episodes", type=int, default=None,
+                       help="episodes for --eval (default: 100) or --gif (default: 1)")
+    group.add_argument("--render", action="store_true",
+                       help="with --eval: trajectories.png next to model.pt")
+    group.add_argument("--gif", action="store_true",
+                       help="with --eval: episode.gif next to model.pt")
+    group.add_argument("--seeds", type=int, default=STUDY_SEEDS,
+                       help=f"seeds per algorithm for --compare (default: {STUDY_SEEDS})")
+    group.add_argument("--jobs", type=int, default=2,
+                       help="runs at a time for --compare (default: 2)")
+    groups = {}
+    for field in dataclasses.fields(Config):   # one flag per Config field; only given ones
+        name = field.metadata["group"]
+        groups.setdefault(name, parser.add_argument_group(name)).add_argument(
+            "--" + field.name.replace("_", "-"), **flag_options(field))
     return parser
 
 
@@ -2308,7 +2402,7 @@ def main(argv=None):
                 cfg = Config(**{**saved, **given, "out": os.path.dirname(args.resume) or "."})
             else:
                 cfg = Config(**given)
-            out = train(cfg, resume=args.resume, overwrite=args.overwrite, quiet=args.quiet)
+            out = run(cfg, resume=args.resume, overwrite=args.overwrite, quiet=args.quiet)
             rows = read_metrics(os.path.join(out, "metrics.csv"))
             solved = solved_at(rows)
             outcome = (f"first reached {SOLVED_RETURN} at step {solved[0]:,.0f} "

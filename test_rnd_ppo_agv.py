@@ -138,18 +138,21 @@ def test_an_unreachable_target_is_found_and_warned_about():
         assert agv.can_touch(scene, scene.targets[0]) == passes and bool(caught) != passes
 
 
-def test_bad_user_scenes_are_refused():
+def test_bad_user_scenes_are_refused_by_the_arena_and_lists_are_welcome():
+    arena = lambda **kw: agv.AGVArena(open_scene(**kw))
     with pytest.raises(ValueError, match="overlaps a shelf"):
-        open_scene(shelves=((-1.0, 4.0, 1.0, 6.0),))
+        arena(shelves=((-1.0, 4.0, 1.0, 6.0),))
     with pytest.raises(ValueError, match="inside the walls"):
-        open_scene(targets=((9.8, 0.0),))
+        arena(targets=((9.8, 0.0),))
     for bad in (dict(side=math.nan), dict(start=(0.0, math.inf)), dict(targets=((math.nan, 1.0),)),
                 dict(shelves=((0.0, 0.0, math.inf, 1.0),)), dict(ray_length=math.inf)):
         with pytest.raises(ValueError, match="finite"):
-            open_scene(**bad)
+            arena(**bad)
     for steps in (50.5, 50.0, "50", True):
         with pytest.raises(ValueError, match="max_steps must be an integer"):
-            open_scene(max_steps=steps)
+            arena(max_steps=steps)
+    listed = arena(start=[0.0, 0.0], targets=[[0.0, 5.0]], shelves=[[-1.0, 2.0, 1.0, 3.0]])
+    assert listed.scene.targets == ((0.0, 5.0),) and listed.reset()[0].shape == (1, agv.OBS_DIM)
 
 
 # =============================================================================================
@@ -591,7 +594,8 @@ def test_reward_normaliser_divides_by_the_std_of_discounted_returns():
     rng = np.random.default_rng(1)
     r = rng.normal(size=(50, 3))
     norm = agv.RewardNormaliser(3, gamma=0.9)
-    out = norm(r)
+    norm.update(r)
+    out = norm.normalise(r)
     ret, returns = np.zeros(3), []
     for row in r:
         ret = 0.9 * ret + row
@@ -603,7 +607,7 @@ def test_policy_samples_are_stored_unclipped_with_normal_s_log_prob():
     agent, s = agv.ActorCritic(hidden=16), torch.randn(500, agv.OBS_DIM)
     with torch.no_grad():
         agent.log_std.copy_(torch.tensor([1.0, -0.5]))   # wide noise: many samples fall
-        a = torch.as_tensor(agent.sampler()(s.numpy(), np.random.default_rng(0)))  # off [-1, 1]
+        a = torch.as_tensor(agv.numpy_policy(agent)(s.numpy(), np.random.default_rng(0)))  # off [-1, 1]
         normal = torch.distributions.Normal(agent.actor(s), agent.log_std.exp())
         mu, log_std = agent.gaussian(s)
         logp = agent.log_prob(a, mu, log_std)
@@ -621,7 +625,7 @@ def test_numpy_sampler_is_the_torch_policy():
         agent.actor.linears[-1].weight.mul_(100)   # a mean well away from 0
         agent.log_std.copy_(torch.tensor([0.7, -1.2]))   # the first std above the cap of 1
         mu, std = agent.actor(s), agent.std()
-    sample = agent.sampler()
+    sample = agv.numpy_policy(agent)
 
     class NoNoise:
         def standard_normal(self, shape, dtype):
@@ -635,22 +639,22 @@ def test_numpy_sampler_is_the_torch_policy():
 
 
 def test_checkpoint_holds_exactly_what_training_ended_with(tmp_path, monkeypatch):
-    live = {}
-    real = agv.RunFiles.__init__
+    live, real = {}, agv.train
 
-    def keep_parts(self, cfg, parts, *args):   # the objects train() itself trains
-        live.update(parts)
-        real(self, cfg, parts, *args)
-    monkeypatch.setattr(agv.RunFiles, "__init__", keep_parts)
+    def keep_state(*args):   # the objects train() itself trains
+        for record in real(*args):
+            live.update(record["state"])
+            yield record
+    monkeypatch.setattr(agv, "train", keep_state)
     cfg = tiny_config(tmp_path, total_timesteps=64 + 2 * 128)
-    out = agv.train(cfg, quiet=True)
-    cfg2, scene, agent, rnd, obs_rms = agv.load_policy(os.path.join(out, "model.pt"))
+    out = agv.run(cfg, quiet=True)
+    cfg2, scene, agent, rnd, obs_norm = agv.load_policy(os.path.join(out, "model.pt"))
     assert cfg2 == cfg and scene == agv.SCENES[cfg.scene]
     for loaded, trained in ((agent, live["agent"]), (rnd, live["rnd"])):
         for (name, p), q in zip(loaded.state_dict().items(), trained.state_dict().values()):
             assert torch.equal(p, q), name
-    np.testing.assert_array_equal(obs_rms.mean, live["obs_rms"].mean)
-    np.testing.assert_array_equal(obs_rms.var, live["obs_rms"].var)
+    np.testing.assert_array_equal(obs_norm.mean, live["obs_norm"].mean)
+    np.testing.assert_array_equal(obs_norm.var, live["obs_norm"].var)
     ckpt = torch.load(os.path.join(out, "model.pt"), weights_only=True)
     assert ckpt["global_step"] == 64 + 2 * 128
     for name in ("opt", "rnd_opt"):   # the optimisers' moments too, for --resume
@@ -667,22 +671,22 @@ def test_checkpoint_holds_exactly_what_training_ended_with(tmp_path, monkeypatch
 
 def test_resume_continues_the_step_count_optimiser_and_normalisers(tmp_path):
     cfg = tiny_config(tmp_path, total_timesteps=64 + 2 * 128)
-    out = agv.train(cfg, quiet=True)
+    out = agv.run(cfg, quiet=True)
     first = torch.load(os.path.join(out, "model.pt"), weights_only=True)
-    agv.train(agv.Config(**{**dataclasses.asdict(cfg), "total_timesteps": 64 + 4 * 128}),
+    agv.run(agv.Config(**{**dataclasses.asdict(cfg), "total_timesteps": 64 + 4 * 128}),
               resume=os.path.join(out, "model.pt"), quiet=True)
     second = torch.load(os.path.join(out, "model.pt"), weights_only=True)
     rows = agv.read_metrics(os.path.join(out, "metrics.csv"))
     assert [r["global_step"] for r in rows] == [64 + k * 128 for k in range(1, 5)]
     assert second["global_step"] == 64 + 4 * 128
     assert second["opt"]["steps"] == first["opt"]["steps"] + 2 * cfg.epochs * 2   # 2 per epoch
-    assert second["obs_rms"]["count"] == pytest.approx(first["obs_rms"]["count"] + 2 * 128)
+    assert second["obs_norm"]["count"] == pytest.approx(first["obs_norm"]["count"] + 2 * 128)
 
 
 def test_ppo_leaves_the_predictor_untouched_and_rnd_ppo_never_trains_f(tmp_path):
     for algo in ("ppo", "rnd_ppo"):
         fresh_agent, fresh_rnd = agv.make_networks(tiny_config(tmp_path, algo=algo))
-        out = agv.train(tiny_config(tmp_path / algo, algo=algo), quiet=True)
+        out = agv.run(tiny_config(tmp_path / algo, algo=algo), quiet=True)
         rnd = torch.load(os.path.join(out, "model.pt"), weights_only=True)["rnd"]
         for name, p in fresh_rnd.state_dict().items():
             same = torch.equal(p, rnd[name])
@@ -700,12 +704,12 @@ def test_rnd_input_and_r_i_window_reach_the_networks_and_line_13(tmp_path):
     columns, and line 13's statistics stop counting at the window (the default's 10,240 is
     longer than this run, so it counts every iteration)."""
     t_m = TINY["num_envs"] * TINY["num_steps"]
-    out = agv.train(tiny_config(tmp_path / "switched", rnd_input="position", r_i_window=t_m),
+    out = agv.run(tiny_config(tmp_path / "switched", rnd_input="position", r_i_window=t_m),
                     quiet=True)
     ckpt = torch.load(os.path.join(out, "model.pt"), weights_only=True)
     assert ckpt["rnd"]["f.0.weight"].shape[1] == ckpt["rnd"]["f_hat.0.weight"].shape[1] == 4
     assert ckpt["r_i_norm"]["rms"]["count"] == t_m
-    out = agv.train(tiny_config(tmp_path / "defaults"), quiet=True)
+    out = agv.run(tiny_config(tmp_path / "defaults"), quiet=True)
     ckpt = torch.load(os.path.join(out, "model.pt"), weights_only=True)
     assert ckpt["rnd"]["f.0.weight"].shape[1] == agv.OBS_DIM
     assert ckpt["r_i_norm"]["rms"]["count"] > 2 * t_m      # every iteration's T_m counted
@@ -723,7 +727,7 @@ def test_two_value_heads_end_r_e_s_return_at_a_touch_and_run_r_i_s_on(tmp_path, 
     monkeypatch.setattr(agv, "ppo_loss", lambda lp, old, adv, eps: seen.append(adv.clone())
                         or real_loss(lp, old, adv, eps))
     cfg = tiny_config(tmp_path, scene="near", value_heads=2, total_timesteps=64 + 128)
-    out = agv.train(cfg, quiet=True)
+    out = agv.run(cfg, quiet=True)
     assert len(calls) == 2   # one iteration: r_e's stream, then r_i's
     (r_e, v_e, v_e_next, term_e, done_e, *_), (adv_e, _) = calls[0]
     (r_i, v_i, v_i_next, term_i, done_i, *_), (adv_i, _) = calls[1]
@@ -735,7 +739,7 @@ def test_two_value_heads_end_r_e_s_return_at_a_touch_and_run_r_i_s_on(tmp_path, 
     ckpt = torch.load(os.path.join(out, "model.pt"), weights_only=True)
     assert ckpt["agent"]["critic.4.weight"].shape[0] == 2 and ckpt["config"]["value_heads"] == 2
     calls.clear()   # PPO has one reward, so one head and one GAE, whatever value_heads says
-    ppo = agv.train(dataclasses.replace(cfg, algo="ppo", out=str(tmp_path / "ppo")), quiet=True)
+    ppo = agv.run(dataclasses.replace(cfg, algo="ppo", out=str(tmp_path / "ppo")), quiet=True)
     assert len(calls) == 1
     ckpt = torch.load(os.path.join(ppo, "model.pt"), weights_only=True)
     assert ckpt["agent"]["critic.4.weight"].shape[0] == 1
@@ -753,7 +757,7 @@ def test_gamma_i_discounts_r_i_and_gamma_r_e(heads, tmp_path, monkeypatch):
                         or real_norm(n, gamma, *a))
     cfg = tiny_config(tmp_path, value_heads=heads, gamma=0.999, gamma_i=0.9,
                       total_timesteps=64 + 128)
-    agv.train(cfg, quiet=True)
+    agv.run(cfg, quiet=True)
     assert normalisers == [0.999, 0.9]   # r_e's (used with --norm-r-e), then r_i's
     assert gammas == ([0.999] if heads == 1 else [0.999, 0.9])
 
@@ -856,7 +860,7 @@ def test_the_bounds_loss_brings_the_policy_mean_back_into_the_action_box_under_n
     for bound_coef in (agv.Config.bound_coef, 0.0):
         cfg = tiny_config(tmp_path / str(bound_coef), algo="ppo", lr=0.01, bound_coef=bound_coef,
                           batch_size=64, total_timesteps=64 + 20 * 128)
-        rows = agv.read_metrics(os.path.join(agv.train(cfg, quiet=True), "metrics.csv"))
+        rows = agv.read_metrics(os.path.join(agv.run(cfg, quiet=True), "metrics.csv"))
         late[bound_coef] = [r["mu_abs"] for r in rows[-10:]]
     assert agv.Config.bound_coef > 0 and max(late[agv.Config.bound_coef]) < 1.5
     assert min(late[0.0]) > 2.0   # without it, the mean stays out
@@ -882,7 +886,7 @@ def test_advantages_reach_eq6_raw_or_normalised_per_minibatch(adv_norm, tmp_path
     monkeypatch.setattr(agv, "ppo_loss", lambda lp, old, adv, eps: seen.append(adv.clone())
                         or real_loss(lp, old, adv, eps))
     cfg = tiny_config(tmp_path, adv_norm=adv_norm, total_timesteps=64 + 128)
-    agv.train(cfg, quiet=True)
+    agv.run(cfg, quiet=True)
     per_epoch = len(seen) // cfg.epochs
     if adv_norm:
         for adv in seen:
@@ -900,16 +904,17 @@ def test_a_late_goal_reward_is_blown_up_by_line_14_s_normaliser_so_r_e_stays_raw
     norm = agv.RewardNormaliser(16, gamma=0.99)
     penalty = np.full((64, 16), -1 / 2000)
     for _ in range(200):
-        norm(penalty)
+        norm.update(penalty)
     late = penalty.copy()
     late[-1, 0] = agv.R_GOAL
-    assert norm(late)[-1, 0] > 80 * agv.R_GOAL
+    norm.update(late)
+    assert norm.normalise(late)[-1, 0] > 80 * agv.R_GOAL
     assert not agv.Config.norm_r_e   # so by default line 15 gets r_e as Eq. (2) gives it (next)
 
 
 def test_r_e_reaches_line_15_raw_unless_norm_r_e(tmp_path):
     for norm in (False, True):
-        out = agv.train(tiny_config(tmp_path / str(norm), norm_r_e=norm), quiet=True)
+        out = agv.run(tiny_config(tmp_path / str(norm), norm_r_e=norm), quiet=True)
         rows = agv.read_metrics(os.path.join(out, "metrics.csv"))
         if norm:
             assert all(r["r_e_scale"] != 1 for r in rows)
@@ -918,7 +923,7 @@ def test_r_e_reaches_line_15_raw_unless_norm_r_e(tmp_path):
 
 
 def test_metrics_diagnose_the_policy_and_the_reward_scales(tmp_path):
-    out = agv.train(tiny_config(tmp_path), quiet=True)
+    out = agv.run(tiny_config(tmp_path), quiet=True)
     rows = agv.read_metrics(os.path.join(out, "metrics.csv"))
     ckpt = torch.load(os.path.join(out, "model.pt"), weights_only=True)
     first, last = rows[0], rows[-1]
@@ -933,7 +938,7 @@ def test_metrics_diagnose_the_policy_and_the_reward_scales(tmp_path):
         assert last[f"{name}_scale"] == pytest.approx(math.sqrt(var + 1e-8), rel=1e-5)
         assert last[f"{name}_hat_max"] > 0
     assert all(r["explained_var"] <= 1 for r in rows)
-    ppo = agv.read_metrics(os.path.join(agv.train(tiny_config(tmp_path / "ppo", algo="ppo"),
+    ppo = agv.read_metrics(os.path.join(agv.run(tiny_config(tmp_path / "ppo", algo="ppo"),
                                                   quiet=True), "metrics.csv"))
     assert all(math.isnan(r["r_i_scale"]) and r["r_i_hat_max"] == 0 for r in ppo)
 
@@ -950,7 +955,7 @@ def test_short_training_beats_a_random_policy(tmp_path, monkeypatch):
         *_, info = arena.step(rng.uniform(-1, 1, (32, 2)))
         random_returns += list(info["episode"]["r"][info["_episode"]])
     cfg = agv.Config(scene="room", num_envs=16, total_timesteps=80_000, out=str(tmp_path))
-    out = agv.train(cfg, quiet=True)
+    out = agv.run(cfg, quiet=True)
     rows = agv.read_metrics(os.path.join(out, "metrics.csv"))
     assert rows[-1]["return_mean"] > np.mean(random_returns) + 1.0
     result = agv.evaluate(os.path.join(out, "model.pt"), episodes=16)
@@ -968,7 +973,7 @@ def test_a_nan_loss_stops_training_and_keeps_the_last_good_checkpoint(tmp_path, 
 
     monkeypatch.setattr(agv, "ppo_loss", poisoned)
     with pytest.raises(FloatingPointError, match="policy loss is nan"):
-        agv.train(tiny_config(tmp_path, total_timesteps=10_000), quiet=True)
+        agv.run(tiny_config(tmp_path, total_timesteps=10_000), quiet=True)
     ckpt = torch.load(tmp_path / "model.pt", weights_only=True)
     assert ckpt["global_step"] == 64 + 128
     assert all(torch.isfinite(p).all() for p in ckpt["agent"].values())
@@ -979,7 +984,7 @@ def test_a_nan_mid_iteration_saves_the_finished_iteration_not_the_half_updated_w
     # The copy of the last finished iteration must not share tensors with the live networks
     # and optimisers: the NaN comes at iteration 2's second minibatch, after one Adam step of it.
     finished = tmp_path / "one_iteration"
-    agv.train(tiny_config(finished, total_timesteps=64 + 128), quiet=True)
+    agv.run(tiny_config(finished, total_timesteps=64 + 128), quiet=True)
     calls, real = {"n": 0}, agv.ppo_loss
 
     def poisoned(*args):
@@ -987,7 +992,7 @@ def test_a_nan_mid_iteration_saves_the_finished_iteration_not_the_half_updated_w
         return real(*args) * (float("nan") if calls["n"] == 8 else 1.0)   # 6 per iteration
     monkeypatch.setattr(agv, "ppo_loss", poisoned)
     with pytest.raises(FloatingPointError, match="policy loss is nan"):
-        agv.train(tiny_config(tmp_path / "nan", total_timesteps=10_000), quiet=True)
+        agv.run(tiny_config(tmp_path / "nan", total_timesteps=10_000), quiet=True)
     saved, reference = (torch.load(d / "model.pt", weights_only=True)
                         for d in (tmp_path / "nan", finished))
     assert saved["global_step"] == reference["global_step"] == 64 + 128
@@ -1021,7 +1026,7 @@ def test_metrics_are_appended_and_model_pt_is_written_every_k_iterations(tmp_pat
         real_log(self, *args)
         texts.append(open(self.metrics).read())
     monkeypatch.setattr(agv.RunFiles, "log", log_and_read)
-    agv.train(tiny_config(tmp_path, total_timesteps=64 + 8 * 128), quiet=True)
+    agv.run(tiny_config(tmp_path, total_timesteps=64 + 8 * 128), quiet=True)
     assert len(texts) == 8 and all(b.startswith(a) for a, b in zip(texts, texts[1:]))
     assert [len(x.splitlines()) for x in texts] == list(range(2, 10))   # header + one per row
     assert writes.count("metrics.csv") == 1           # the header; rows are appended
@@ -1041,7 +1046,7 @@ def test_a_crash_between_checkpoints_loses_no_row_on_resume(tmp_path, monkeypatc
     monkeypatch.setattr(agv.RunFiles, "__exit__", lambda self, *exc: False)
     cfg = tiny_config(tmp_path, total_timesteps=64 + 8 * 128)
     with pytest.raises(RuntimeError):
-        agv.train(cfg, quiet=True)
+        agv.run(cfg, quiet=True)
     before = (tmp_path / "metrics.csv").read_text().splitlines()
     assert len(before) == 1 + 5
     assert torch.load(tmp_path / "model.pt", weights_only=True)["global_step"] == 64 + 3 * 128
@@ -1049,7 +1054,7 @@ def test_a_crash_between_checkpoints_loses_no_row_on_resume(tmp_path, monkeypatc
         f.write("1234,5.")                           # a row cut short mid-write
     monkeypatch.setattr(agv.RunFiles, "log", real_log)
     monkeypatch.setattr(agv.RunFiles, "__exit__", real_exit)
-    agv.train(cfg, resume=str(tmp_path / "model.pt"), quiet=True)
+    agv.run(cfg, resume=str(tmp_path / "model.pt"), quiet=True)
     after = agv.read_metrics(tmp_path / "metrics.csv")
     assert [r["global_step"] for r in after] == [64 + k * 128 for k in range(1, 9)]
     assert (tmp_path / "metrics.csv").read_text().splitlines()[:4] == before[:4]   # kept as
@@ -1113,7 +1118,7 @@ def test_flags_take_the_type_of_their_default():
 
     @dataclasses.dataclass
     class WithSwitch:
-        render: bool = dataclasses.field(default=False, metadata={"help": "draw"})
+        render: bool = dataclasses.field(default=False, metadata={"help": "draw", "group": "g"})
     (field,) = dataclasses.fields(WithSwitch)
     assert agv.flag_options(field)["action"] is agv.argparse.BooleanOptionalAction
 
@@ -1144,7 +1149,7 @@ def test_explain_prints_each_pseudocode_line_in_order_and_writes_nothing(algo, t
     assert agv.main(argv) == 0
     out = capsys.readouterr().out
     heads = [line.split(":")[0] for line in out.splitlines() if line and not line[0].isspace()]
-    assert heads[1:] == ["Lines 1-3", "warm-up", "Line 5", "Line 6", "Lines 7-12",
+    assert heads[1:] == ["Lines 1-3", "warm-up", "Line 4", "Line 5", "Line 6", "Lines 7-12",
                          "Lines 13-14", "Line 15", "Line 16", "Lines 17-20"]
     assert [f"epoch {k}/3" in out for k in (1, 2, 3)] == [True] * 3
     assert ("after N_pre = 4 Adam steps" in out) == (algo == "rnd_ppo")
@@ -1169,7 +1174,7 @@ def one_error_line(capsys):
 def finished_run(tmp_path_factory):
     """A tiny finished run (model.pt, snapshots, metrics.csv) to copy, damage and resume."""
     out = tmp_path_factory.mktemp("finished")
-    agv.train(tiny_config(out, total_timesteps=64 + 8 * 128), quiet=True)
+    agv.run(tiny_config(out, total_timesteps=64 + 8 * 128), quiet=True)
     return out
 
 
@@ -1220,7 +1225,7 @@ def test_the_learning_rate_stays_or_with_lr_decay_falls_linearly_to_0(tmp_path):
     lr x (1 - its first step / total) with --lr-decay."""
     for decay in (True, False):
         cfg = tiny_config(tmp_path / str(decay), lr_decay=decay)
-        rows = agv.read_metrics(os.path.join(agv.train(cfg, quiet=True), "metrics.csv"))
+        rows = agv.read_metrics(os.path.join(agv.run(cfg, quiet=True), "metrics.csv"))
         assert len(rows) == 3
         for r in rows:   # 128 decisions per iteration; the lr is the one it started with
             share = 1 - (r["global_step"] - 128) / cfg.total_timesteps if decay else 1.0
@@ -1237,7 +1242,7 @@ def test_extending_a_run_follows_the_new_length_and_renames_old_snapshots(finish
     cfg = agv.Config(**{**torch.load(run / "model.pt", weights_only=True)["config"],
                         "total_timesteps": 64 + 16 * 128, "out": str(run),
                         "lr_decay": True})   # a schedule that depends on the length
-    agv.train(cfg, resume=str(run / "model.pt"), quiet=True)
+    agv.run(cfg, resume=str(run / "model.pt"), quiet=True)
     rows = agv.read_metrics(run / "metrics.csv")
     for r in rows[len(old):]:   # as if planned that long: lr of the new length's schedule
         assert r["lr"] == pytest.approx(cfg.lr * (1 - (r["global_step"] - 128) /
@@ -1254,7 +1259,7 @@ def test_a_run_of_a_users_scene_resumes_from_the_layout_in_its_checkpoint(tmp_pa
     room = agv.Scene("my_room", 10.0, (-2.5, -2.5), ((2.5, 2.5),), (), 200, 10.0)
     monkeypatch.setitem(agv.SCENES, "my_room", room)
     cfg = tiny_config(tmp_path, scene="my_room")
-    agv.train(cfg, quiet=True)
+    agv.run(cfg, quiet=True)
     monkeypatch.delitem(agv.SCENES, "my_room")           # a new process: only the file's scenes
     assert agv.main(["--resume", str(tmp_path / "model.pt"), "--total-timesteps", "1000",
                      "--quiet"]) == 0
@@ -1379,18 +1384,18 @@ def test_refused_settings_leave_the_run_untouched(finished_run, tmp_path, capsys
                 dict(beta="0.5")):                        # from Python, the same refusal
         name = next(iter(bad))
         with pytest.raises(ValueError, match=f"{name} must be of type"):
-            agv.train(agv.Config(**{**dataclasses.asdict(tiny_config(run)), **bad}),
+            agv.run(agv.Config(**{**dataclasses.asdict(tiny_config(run)), **bad}),
                       overwrite=True)
         assert files_of(run) == before
 
 
 def test_ctrl_c_before_the_first_iteration_says_nothing_was_saved(tmp_path, monkeypatch):
-    @agv.contextlib.contextmanager
-    def pressed_at_once():
-        yield {"now": True}
-    monkeypatch.setattr(agv, "deferred_interrupt", pressed_at_once)
+    def interrupted_at_once(*args):   # a second Ctrl-C during the warm-up
+        raise KeyboardInterrupt
+        yield
+    monkeypatch.setattr(agv, "train", interrupted_at_once)
     with pytest.raises(agv.Interrupted, match="no iteration had finished"):
-        agv.train(tiny_config(tmp_path), quiet=True)
+        agv.run(tiny_config(tmp_path), quiet=True)
     assert not (tmp_path / "model.pt").exists()
 
 
@@ -1409,11 +1414,11 @@ def test_run_status_tells_done_partial_and_new(tmp_path, monkeypatch):
             log_then_ctrl_c.sent = os.kill(os.getpid(), signal.SIGINT)
     monkeypatch.setattr(agv.RunFiles, "log", log_then_ctrl_c)
     with pytest.raises(agv.Interrupted, match="continue with"):
-        agv.train(cfg, quiet=True)
+        agv.run(cfg, quiet=True)
     assert agv.read_metrics(os.path.join(cfg.out, "metrics.csv"))[-1]["global_step"] == 64 + 128
     assert agv.run_status(cfg) == "partial"
     monkeypatch.setattr(agv.RunFiles, "log", real)
-    agv.train(cfg, resume=os.path.join(cfg.out, "model.pt"), quiet=True)
+    agv.run(cfg, resume=os.path.join(cfg.out, "model.pt"), quiet=True)
     assert agv.run_status(cfg) == "done"
     assert agv.run_status(dataclasses.replace(cfg, beta=0.3)) == "new"
 
@@ -1478,7 +1483,7 @@ def test_a_study_of_one_scene_keeps_its_table_apart_and_leaves_the_readme(tmp_pa
 def test_training_snapshots_trajectories_and_novelty_map(tmp_path, monkeypatch):
     room = agv.Scene("room", 10.0, (-2.5, -2.5), ((2.5, 2.5),), ((-1.0, 0.0, 1.0, 1.0),), 40, 10.0)
     monkeypatch.setitem(agv.SCENES, "room", room)
-    out = agv.train(tiny_config(tmp_path, scene="room", total_timesteps=64 + 4 * 128), quiet=True)
+    out = agv.run(tiny_config(tmp_path, scene="room", total_timesteps=64 + 4 * 128), quiet=True)
     for pct in agv.SNAPSHOTS:
         ckpt = torch.load(os.path.join(out, f"model_{pct}pct.pt"), weights_only=True)
         assert ckpt["global_step"] >= pct / 100 * (64 + 4 * 128)
@@ -1525,7 +1530,7 @@ def test_readme_quick_commands_run_as_written(tmp_path, monkeypatch, capsys):
 def test_readme_scene_example_trains(tmp_path, monkeypatch):
     text = open(README).read()
     code = text.split("```python\n", 1)[1].split("```", 1)[0]
-    assert "agv.Scene(" in code and "agv.train(" in code
+    assert "agv.Scene(" in code and "agv.run(" in code
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(agv, "SCENES", dict(agv.SCENES))   # the example registers a scene
     short = code.replace("total_timesteps=200_000", "total_timesteps=4096, num_envs=4, "
@@ -1536,7 +1541,7 @@ def test_readme_scene_example_trains(tmp_path, monkeypatch):
 
 
 def test_checkpoint_holds_only_plain_types(tmp_path):
-    out = agv.train(tiny_config(tmp_path, total_timesteps=64 + 128), quiet=True)
+    out = agv.run(tiny_config(tmp_path, total_timesteps=64 + 128), quiet=True)
     ckpt = torch.load(os.path.join(out, "model.pt"), weights_only=True)
 
     def walk(x, path):
