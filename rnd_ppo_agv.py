@@ -27,6 +27,7 @@ import collections
 import contextlib
 import dataclasses
 import errno
+import fcntl
 import functools
 import glob
 import io
@@ -40,6 +41,7 @@ import tempfile
 import time
 import warnings
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 
 import numpy as np
 import pymunk
@@ -990,8 +992,16 @@ def validate(cfg, scene=None):
         allowed = (int, float) if kind is float else kind   # lr 1 is a float too
         if not isinstance(value, allowed) or isinstance(value, bool) != (kind is bool):
             problems.append(f"{field.name} must be of type {kind.__name__}, got {value!r}")
+    if not problems:
+        problems = [f"{f.name} must be a finite number, got {getattr(cfg, f.name)}" for f in
+                    dataclasses.fields(Config) if field_type(f) is float
+                    and not math.isfinite(getattr(cfg, f.name))]
     if problems:
         raise ValueError("invalid settings:\n  " + "\n  ".join(problems))
+    if not 0 <= cfg.seed < 2 ** 63:
+        problems.append(f"seed must lie in 0..2^63-1 (torch's and numpy's range), got {cfg.seed}")
+    if cfg.adv_norm and cfg.batch_size < 2:
+        problems.append("adv_norm divides by a minibatch's std: batch_size must be at least 2")
     if cfg.scene not in SCENES and (scene is None or scene.name != cfg.scene):
         problems.append(f"unknown scene {cfg.scene!r}; valid scenes: {', '.join(SCENES)}")
     else:
@@ -1013,7 +1023,7 @@ def validate(cfg, scene=None):
                  "layers", "rnd_hidden", "rnd_k", "torch_threads"):
         if getattr(cfg, name) < 1:
             problems.append(f"{name} must be at least 1, got {getattr(cfg, name)}")
-    for name in ("seed", "n_pre", "warmup_steps", "alpha", "beta", "lr", "rnd_lr", "ent_coef",
+    for name in ("n_pre", "warmup_steps", "alpha", "beta", "lr", "rnd_lr", "ent_coef",
                  "vf_coef", "max_grad_norm", "clip_eps", "bound_coef", "r_i_window"):
         if not getattr(cfg, name) >= 0:
             problems.append(f"{name} must be >= 0, got {getattr(cfg, name)}")
@@ -1140,11 +1150,17 @@ class RunError(Exception):
 
 
 class Interrupted(KeyboardInterrupt):
-    """Ctrl-C stopped a run after saving it; the message says what model.pt holds."""
+    """A signal (Ctrl-C, SIGTERM, SIGHUP) stopped a run after saving it; the message says what
+    model.pt holds. main() exits with 128 + the signal's number, as a shell reports it."""
+
+    def __init__(self, message, signum=signal.SIGINT):
+        super().__init__(message)
+        self.signum = signum
 
 
 RUN_FILES = ("config.json", "metrics.csv", "model.pt", "model_*pct.pt", "model_step*.pt",
-             "curves.png", "eval.json", "trajectories.png", "episode.gif")   # what --overwrite removes
+             "curves.png", "eval.json", "trajectories.png", "episode.gif", "*.tmp", "*.tmp.gif")
+LOCK = "run.lock"   # held by the one process that writes the directory (RunFiles.start)
 
 
 def run(cfg, resume=None, overwrite=False, quiet=False):
@@ -1164,14 +1180,14 @@ def run(cfg, resume=None, overwrite=False, quiet=False):
         cfg = dataclasses.replace(cfg, out=resume_dir(cfg, resume))
     validate(cfg, scene_from_dict(start["scene"]) if start else None)
     files = RunFiles(cfg, quiet)
-    files.start(resume, start, overwrite)
-    with deferred_interrupt() as stop, files:   # leaving saves model.pt (and curves.png)
+    with deferred_signals(files.stop), files:   # leaving saves model.pt, unlocks the directory
+        files.start(resume, start, overwrite)
         for record in train(cfg, start):
             files.log(record)
-            if stop["now"]:   # a first Ctrl-C: stop after the iteration it came in
+            if files.stop["now"]:   # a first Ctrl-C or SIGTERM: stop after this iteration
                 break
-    if stop["now"] and files.step < cfg.total_timesteps:
-        raise Interrupted(files.how_to_continue())
+    if files.stop["now"] and files.step < cfg.total_timesteps:
+        raise Interrupted(files.how_to_continue(), files.stop["now"])
     return files.out
 
 
@@ -1227,18 +1243,25 @@ class RunFiles:
         self.t0, self.wall0, self.step0, self.step, self.iteration = time.perf_counter(), 0.0, 0, 0, 0
         self.rows, self.last_good = [], None   # last_good: the last finished iteration's state
         self.episodes = collections.deque(maxlen=EPISODE_WINDOW)   # (return, length, reached)
-        self.settings = None
+        self.settings, self.lock, self.stop = None, None, {"now": 0, "saving": False}
 
     def start(self, resume, ckpt, overwrite):
-        """Check, then write: a fresh run refuses a directory that holds a run (unless
-        `overwrite`: then it removes RUN_FILES), a resumed one refuses to rewind its run."""
+        """Lock, check, then write: a fresh run refuses a directory that holds a run (unless
+        `overwrite`: then it removes RUN_FILES), a resumed one refuses another run's checkpoint
+        and to rewind its own. Only config.json and metrics.csv are written here."""
         model = snapshot_path(self.out, 100)
         if os.path.exists(self.out) and not os.path.isdir(self.out):
             raise RunError(f"the run directory {self.out!r} is a file")
-        held = read_metrics(self.metrics)
+        self.take_lock()
+        for path in (self.metrics, os.path.join(self.out, "config.json")):
+            if os.path.exists(path) and not os.path.isfile(path):
+                raise RunError(f"{path} is not a file; move it out of the way")
+        held = [] if overwrite and resume is None else read_metrics(self.metrics)
         if resume is None and (held or os.path.exists(model)) and not overwrite:
-            raise RunError(f"{self.out} already holds a run; continue it with --resume {model}"
-                           ", or start it again with --overwrite")
+            go_on = f"continue it with --resume {model}, or " if os.path.exists(model) else \
+                "it has no model.pt to continue from; "
+            raise RunError(f"{self.out} already holds a run; {go_on}start it again with "
+                           "--overwrite")
         scene = scene_from_dict(ckpt["scene"]) if ckpt else get_scene(self.cfg.scene)
         self.settings = dict(config=dataclasses.asdict(self.cfg), scene=json.loads(json.dumps(
             dataclasses.asdict(scene))))   # the scene's tuples as lists
@@ -1248,16 +1271,13 @@ class RunFiles:
                 raise RunError(f"{resume} is at step {self.step0:,}, at or past total_timesteps "
                                f"{self.cfg.total_timesteps:,}; give a larger --total-timesteps "
                                "to extend it")
+            self.check_own_run(resume, ckpt, held)
             if os.path.exists(model) and not os.path.samefile(resume, model):
                 ahead = load_checkpoint(model)["global_step"]
                 if ahead > self.step0:
                     raise RunError(f"{resume} is at step {self.step0:,}, but its run went on to "
                                    f"step {ahead:,} ({model}): resuming would drop what came "
                                    "after; copy it into a new directory to branch off there")
-        try:
-            os.makedirs(self.out, exist_ok=True)
-        except OSError as e:
-            raise RunError(f"cannot make the run directory {self.out!r}: {e.strerror}") from None
         # eval.json rates a model that now trains on; --overwrite removes the old run entirely
         for pattern in RUN_FILES if overwrite and resume is None else ("eval.json",):
             for path in glob.glob(os.path.join(glob.escape(self.out), pattern)):
@@ -1273,6 +1293,45 @@ class RunFiles:
         write_atomic(self.metrics, lambda f: f.write("".join(
             map(metrics_line, [None] + self.rows)).encode()))
 
+    def take_lock(self):
+        """One writer per run directory: an flock on run.lock, which the kernel releases when
+        the process ends, however it ends (so a killed run's lock blocks no one)."""
+        try:
+            os.makedirs(self.out, exist_ok=True)
+        except OSError as e:
+            raise RunError(f"cannot make the run directory {self.out!r}: {e.strerror}") from None
+        try:
+            self.lock = open(os.path.join(self.out, LOCK), "a+")
+        except OSError as e:
+            raise RunError(f"cannot write in the run directory {self.out!r}: "
+                           f"{e.strerror}") from None
+        try:
+            fcntl.flock(self.lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            self.lock.seek(0)
+            other, self.lock = self.lock.read().strip() or "?", self.lock.close()
+            raise RunError(f"{self.out} is being written by another process (pid {other}); "
+                           "wait for it to end, or stop it") from None
+        self.lock.truncate(0)
+        self.lock.write(str(os.getpid()))
+        self.lock.flush()
+
+    def check_own_run(self, resume, ckpt, held):
+        """A checkpoint goes on only in its own run: its settings those of config.json (but
+        for where and how long it runs), its step a row of metrics.csv."""
+        mine = os.path.join(self.out, "config.json")
+        free = ("total_timesteps", "device", "torch_threads", "out")
+        if os.path.isfile(mine):
+            on_disk = read_json(mine)
+            differ = sorted(k for k in set(on_disk) | set(ckpt["config"]) if k not in free
+                            and on_disk.get(k) != ckpt["config"].get(k))
+            if differ:
+                raise RunError(f"{resume} is not the run of {mine}: they differ in "
+                               f"{', '.join(differ)}; resume it in a directory of its own")
+        if held and self.step0 not in [r["global_step"] for r in held]:
+            raise RunError(f"{resume} is at step {self.step0:,}, a step that {self.metrics} "
+                           "never logged: it is not this directory's run")
+
     def extend(self, old_total):
         """A resumed run with a new total_timesteps goes on as if it had been planned that long:
         with --lr-decay the learning rate is the new length's schedule (so it rises where the
@@ -1286,8 +1345,9 @@ class RunFiles:
         if not self.quiet:
             lr = (f"the learning rate follows the new length's schedule "
                   f"({learning_rate(self.cfg, self.step0):.3g} now); " if self.cfg.lr_decay else "")
-            print(f"extending the run from {old_total:,} to {self.cfg.total_timesteps:,} steps: "
-                  f"{lr}the snapshots of the old length are now model_step<step>.pt", flush=True)
+            print(f"changing the run's length from {old_total:,} to "
+                  f"{self.cfg.total_timesteps:,} steps: {lr}the snapshots of the old length are "
+                  "now model_step<step>.pt", flush=True)
 
     def log(self, record):
         """One iteration done: a metrics row, maybe a progress line, checkpoints when due."""
@@ -1336,6 +1396,15 @@ class RunFiles:
         torch.save(self.last_good, buffer)   # "no space left", and write_atomic passes that on
         write_atomic(path, lambda f: f.write(buffer.getbuffer()))
 
+    def finish(self):
+        """The last finished iteration saved, with its curves; signals wait meanwhile."""
+        self.stop["saving"] = True
+        if self.last_good is not None:
+            self.save(snapshot_path(self.out, 100))
+        if self.rows:
+            plot_curves(self.rows, os.path.join(self.out, "curves.png"),
+                        f"{self.cfg.scene}, {self.cfg.algo}, seed {self.cfg.seed}")
+
     def how_to_continue(self):
         if self.last_good is None:
             return f"no iteration had finished; nothing was saved in {self.out}"
@@ -1348,18 +1417,20 @@ class RunFiles:
 
     def __exit__(self, kind, error, traceback):
         """Leaving run()'s loop: save the last finished iteration, whatever happened."""
-        if self.last_good is not None:
-            self.save(snapshot_path(self.out, 100))
-        if kind is None:
-            plot_curves(self.rows, os.path.join(self.out, "curves.png"),
-                        f"{self.cfg.scene}, {self.cfg.algo}, seed {self.cfg.seed}")
-        elif kind is FloatingPointError:   # say what model.pt now holds
+        try:
+            if self.lock is not None:   # else start() refused: nothing of this run to save
+                self.finish()
+        finally:
+            if self.lock is not None:
+                self.lock.close()   # releases the flock
+        if kind is FloatingPointError:   # say what model.pt now holds
             raise FloatingPointError(f"{error} " + (
                 f"model.pt holds the last good iteration, step {self.last_good['global_step']:,}."
                 if self.last_good else "No iteration had finished; no model.pt was written.")
             ) from None
-        elif issubclass(kind, KeyboardInterrupt):   # a second Ctrl-C, mid-iteration
-            raise Interrupted(self.how_to_continue()) from None
+        elif kind is not None and issubclass(kind, KeyboardInterrupt):   # a second signal
+            raise Interrupted(self.how_to_continue(), self.stop.get("now") or signal.SIGINT) \
+                from None
         return False
 
 
@@ -1418,14 +1489,17 @@ def write_atomic(path, write):
     """Write a file through `write(f)` into a temporary file, then rename it over `path`: a
     crash or a full disk mid-write leaves the previous complete file. The temporary name holds
     the process id, so that two runs never write the same one."""
+    path = os.path.realpath(path)   # through a symbolic link: the link stays, its file changes
     tmp = f"{path}.{os.getpid()}.tmp"
     try:
         with open(tmp, "wb") as f:
             write(f)
         os.replace(tmp, path)
-    except OSError as e:
+    except BaseException as e:   # a full disk, a crash or a signal mid-write: no .tmp stays
         with contextlib.suppress(OSError):
             os.remove(tmp)
+        if not isinstance(e, OSError):
+            raise
         kept = "; the previous file is kept" if os.path.exists(path) else ""
         raise RunError(f"cannot write {path}: " + ("no space left on the device" if
                        e.errno == errno.ENOSPC else str(e.strerror or e)) + kept) from None
@@ -1453,15 +1527,26 @@ def load_checkpoint(path, device="cpu"):
         ["all (it holds a " + type(ckpt).__name__ + ")"]
     if missing:
         raise RunError(f"{path} is not a model.pt of this program: it lacks {', '.join(missing)}")
+    kinds = dict(config=dict, scene=dict, global_step=int, wall_s=(int, float), episodes=list,
+                 rng=dict, arena_rng=dict, torch_rng=torch.Tensor, **dict.fromkeys(PARTS, dict))
+    for key, kind in kinds.items():
+        if not isinstance(ckpt[key], kind) or isinstance(ckpt[key], bool):
+            raise RunError(f"{path} is damaged: its {key} is a {type(ckpt[key]).__name__}")
     unknown = set(ckpt["config"]) - {f.name for f in dataclasses.fields(Config)}
     if unknown:
         raise RunError(f"{path} has settings this program does not know: "
                        f"{', '.join(sorted(unknown))}")
-    try:
-        cfg = validate(Config(**ckpt["config"]), scene_from_dict(ckpt["scene"]))
-    except (TypeError, ValueError) as e:
-        raise RunError(f"{path} holds a layout or settings that are not valid "
-                       f"({' '.join(str(e).split())})") from None
+    try:   # the device it trained on need not be this machine's: run() takes its own
+        validate(Config(**{**ckpt["config"], "device": "auto"}), scene_from_dict(ckpt["scene"]))
+        if ckpt["global_step"] < 0 or not all(isinstance(e, list) and len(e) == 3 and all(
+                isinstance(x, (int, float)) for x in e) for e in ckpt["episodes"]):
+            raise ValueError("its step or its episodes are not what training writes")
+        for key in ("rng", "arena_rng"):   # states that numpy's generator takes
+            np.random.default_rng().bit_generator.state = ckpt[key]
+        torch.Generator().set_state(ckpt["torch_rng"])
+    except (TypeError, ValueError, KeyError, RuntimeError) as e:
+        raise RunError(f"{path} holds a layout, settings or states that are not valid "
+                       f"({' '.join(first_line(e).split())})") from None
     return ckpt
 
 
@@ -1513,14 +1598,35 @@ def metrics_line(row):
 
 
 def read_metrics(path):
-    """metrics.csv as a list of dicts of floats ([] if there is no such file). Every complete
-    line ends in a newline: what follows the last one, a row cut short by a crash, is left out."""
+    """metrics.csv as a list of dicts of numbers, steps and counts as exact ints ([] if there
+    is no such file). Every complete line ends in a newline: what follows the last one, a row
+    cut short by a crash, is left out. A damaged file is a RunError that names it."""
     if not os.path.isfile(path):
         return []
-    with open(path) as f:
-        header, *lines, _ = f.read().split("\n")
-    names = header.split(",")
-    return [dict(zip(names, map(float, line.split(",")))) for line in lines]
+    number = lambda x: int(x) if x.lstrip("-").isdigit() else float(x)
+    try:
+        with open(path) as f:
+            header, *lines, _ = f.read().split("\n")
+        names = header.split(",")
+        rows = [dict(zip(names, map(number, line.split(",")), strict=True)) for line in lines]
+        if names != list(METRICS):
+            raise ValueError("its header is not the one this program writes")
+    except (ValueError, UnicodeDecodeError) as e:
+        raise RunError(f"{path} is damaged ({first_line(e)}); move it away, or start the run "
+                       "again with --overwrite") from None
+    return rows
+
+
+def read_json(path):
+    """A JSON file as a dict; a damaged one is a RunError that names it."""
+    try:
+        with open(path) as f:
+            data = json.load(f)
+    except (ValueError, UnicodeDecodeError) as e:
+        raise RunError(f"{path} is damaged ({first_line(e)}); move it away") from None
+    if not isinstance(data, dict):
+        raise RunError(f"{path} is damaged (it holds no settings); move it away")
+    return data
 
 
 def solved_at(rows, threshold=SOLVED_RETURN):
@@ -1532,24 +1638,29 @@ def solved_at(rows, threshold=SOLVED_RETURN):
     return None
 
 
-@contextlib.contextmanager
-def deferred_interrupt():
-    """Inside, a first Ctrl-C only sets flag["now"], so that training finishes its iteration,
-    saves and returns; a second Ctrl-C aborts at once."""
-    flag = {"now": False}
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
+
+@contextlib.contextmanager
+def deferred_signals(flag):
+    """Inside, a first Ctrl-C, SIGTERM or SIGHUP only sets flag["now"] to its number, so that
+    training finishes its iteration and saves; a second one stops the iteration at once (the
+    last finished one is saved). While flag["saving"], signals wait for the save to end."""
     def handler(signum, frame):
+        if flag["saving"]:
+            return
         if flag["now"]:
             raise KeyboardInterrupt
-        flag["now"] = True
-        print("\ninterrupted: finishing this iteration and saving (Ctrl-C again aborts)",
-              flush=True)
+        flag["now"] = signum
+        print(f"\n{signal.Signals(signum).name}: finishing this iteration and saving (again: "
+              "stop now, keep the last finished one)", file=sys.stderr, flush=True)
 
-    previous = signal.signal(signal.SIGINT, handler)
+    previous = {s: signal.signal(s, handler) for s in STOP_SIGNALS}
     try:
         yield flag
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for s, h in previous.items():
+            signal.signal(s, h)
 
 
 def progress_line(row, total):
@@ -1783,12 +1894,16 @@ def animate(model_path, path, episodes=1, seed=0, seconds=10.0, fps=15):
 
     fig.tight_layout(rect=(0, 0, 1, 0.93))
     writer, tmp = PillowWriter(fps=fps), f"{path}.{os.getpid()}.tmp.gif"   # renamed when done
-    with writer.saving(fig, tmp, dpi=fig.dpi):   # one draw per frame (FuncAnimation makes 3)
-        for frame in frames:
-            draw(frame)
-            writer.grab_frame()
-    os.replace(tmp, path)
-    pyplot().close(fig)
+    try:
+        with writer.saving(fig, tmp, dpi=fig.dpi):   # one draw per frame (FuncAnimation: 3)
+            for frame in frames:
+                draw(frame)
+                writer.grab_frame()
+        os.replace(tmp, path)
+    finally:   # Ctrl-C or a full disk: no half-written GIF stays
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        pyplot().close(fig)
     return len(frames)
 
 
@@ -1917,63 +2032,112 @@ def for_algo(cfg, algo):
 
 
 def run_status(cfg):
-    """'done', 'partial' (same settings, resumable) or 'new': may a study reuse this run?"""
-    out = run_dir(cfg)
+    """'done' (its model.pt and last metrics row are at total_timesteps), 'partial' (the same
+    settings, resumable) or 'new': may a study reuse this run?"""
+    out, model = run_dir(cfg), snapshot_path(run_dir(cfg), 100)
     try:
-        with open(os.path.join(out, "config.json")) as f:
-            same = json.load(f) == dataclasses.asdict(cfg)
-    except (OSError, ValueError):
+        same = read_json(os.path.join(out, "config.json")) == dataclasses.asdict(cfg)
+    except (OSError, RunError):
         return "new"
-    if not same or not os.path.exists(snapshot_path(out, 100)):
+    if not same or not os.path.exists(model):
         return "new"
-    rows = read_metrics(os.path.join(out, "metrics.csv"))
-    return "done" if rows and rows[-1]["global_step"] >= cfg.total_timesteps else "partial"
+    rows, step = read_metrics(os.path.join(out, "metrics.csv")), load_checkpoint(model)["global_step"]
+    at_end = step >= cfg.total_timesteps and rows and rows[-1]["global_step"] == step
+    return "done" if at_end else "partial"
 
 
 def evaluation(out, episodes=100):
     """The deterministic policy's success rate over `episodes`, kept in eval.json beside
-    model.pt (a fresh run in the same directory deletes it)."""
-    path = os.path.join(out, "eval.json")
-    if not os.path.exists(path):
-        rate = evaluate(snapshot_path(out, 100), episodes)["success_rate"]
-        write_atomic(path, lambda f: f.write(json.dumps({"success_rate": rate}).encode()))
-    with open(path) as f:
-        return json.load(f)["success_rate"]
+    model.pt with the step of the model it rates (evaluated again when model.pt moves on)."""
+    path, step = os.path.join(out, "eval.json"), load_checkpoint(snapshot_path(out, 100))["global_step"]
+    try:
+        saved = read_json(path)
+    except (OSError, RunError):   # none yet, or damaged: it is only a cache
+        saved = {}
+    if saved.get("global_step") != step or saved.get("episodes") != episodes:
+        saved = dict(success_rate=evaluate(snapshot_path(out, 100), episodes)["success_rate"],
+                     global_step=step, episodes=episodes)
+        write_atomic(path, lambda f: f.write(json.dumps(saved).encode()))
+    return saved["success_rate"]
 
 
-def study_worker(stop):
+def study_worker(stop, parent):
     """A process of the study's pool. Ctrl-C reaches every process: run() handles it itself
-    (finish the iteration, save), and `stop` tells the runs still queued not to start."""
-    global STUDY_STOP
+    (finish the iteration, save), and `stop` tells the runs still queued not to start. The
+    kernel sends SIGTERM when the study's process dies (Linux), and run() saves on SIGTERM."""
+    global STUDY_STOP, STUDY_PARENT
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    STUDY_STOP = stop
+    STUDY_STOP, STUDY_PARENT = stop, parent
+    with contextlib.suppress(OSError, AttributeError):
+        import ctypes
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)   # PR_SET_PDEATHSIG
+    if os.getppid() != parent:   # it died before that
+        os._exit(128 + signal.SIGTERM)
 
 
-def study_job(cfg):
+def study_job(cfg, scene):
+    """One run of a study, in a worker: trained or resumed, then evaluated. Returns
+    (status, solved_at, wall seconds), status 'done', 'stopped' or 'interrupted'."""
     if STUDY_STOP.is_set():
-        return
+        return "stopped", None, 0.0
+    SCENES.setdefault(scene.name, scene)   # a user's scene, registered in the study's process
     model = snapshot_path(run_dir(cfg), 100)
     try:   # a "new" run replaces only a folder with no model.pt: nothing there to continue
         out = run(cfg, resume=model if run_status(cfg) == "partial" else None,
                   overwrite=not os.path.exists(model), quiet=True)
     except Interrupted:   # saved; the study's next call resumes it
-        return
+        if os.getppid() != STUDY_PARENT:   # the study is gone: so is this worker
+            os._exit(128 + signal.SIGTERM)
+        return "interrupted", None, 0.0
     evaluation(out)
+    rows = read_metrics(os.path.join(out, "metrics.csv"))
+    return "done", solved_at(rows), rows[-1]["wall_s"]
 
 
 def run_all(cfgs, jobs):
-    """Trains (or resumes) every config, `jobs` runs at a time, each evaluated once at its end."""
+    """Trains (or resumes) every config, `jobs` runs at a time, each evaluated once at its end,
+    with a line as each run ends. Raises RunError, or Interrupted, naming the runs that did
+    not finish, if any did not."""
     context = multiprocessing.get_context("spawn")   # fresh processes: no torch state shared
-    stop = context.Event()
-    with ProcessPoolExecutor(jobs, context, initializer=study_worker, initargs=(stop,)) as pool:
-        futures = [pool.submit(study_job, cfg) for cfg in cfgs]
-        try:
-            for future in as_completed(futures):
-                future.result()
-        except KeyboardInterrupt:
-            stop.set()
-            raise KeyboardInterrupt("finished runs are kept, and the same command resumes the "
-                                    "others") from None
+    stop, begin, unfinished = context.Event(), time.perf_counter(), {}
+    def on_signal(signum, frame):   # SIGTERM or SIGHUP to the study: as Ctrl-C to it
+        raise Interrupted("", signum)
+    previous = {s: signal.signal(s, on_signal) for s in STOP_SIGNALS[1:]}   # SIGTERM, SIGHUP
+    try:
+        with ProcessPoolExecutor(jobs, context, initializer=study_worker,
+                                 initargs=(stop, os.getpid())) as pool:
+            futures = {pool.submit(study_job, cfg, get_scene(cfg.scene)): cfg for cfg in cfgs}
+            try:
+                for k, future in enumerate(as_completed(futures), 1):
+                    cfg, (status, solved, wall) = futures[future], future.result()
+                    if status != "done":
+                        unfinished[run_dir(cfg)] = status
+                        continue
+                    eta = (time.perf_counter() - begin) / k * (len(cfgs) - k)
+                    got = f"reached {SOLVED_RETURN} at step {solved[0]:,}" if solved else \
+                        f"did not reach {SOLVED_RETURN}"
+                    print(f"[{k}/{len(cfgs)}] {cfg.scene} {cfg.algo} seed {cfg.seed}: {got}, "
+                          f"{wall:.0f} s | ETA {eta / 60:.1f} min", flush=True)
+            except KeyboardInterrupt as e:
+                stop.set()
+                signum = getattr(e, "signum", signal.SIGINT)
+                if signum != signal.SIGINT:   # Ctrl-C reaches the workers; SIGTERM does not
+                    for process in list(pool._processes.values()):
+                        process.terminate()
+                raise Interrupted("finished runs are kept, and the same command resumes the "
+                                  "others", signum) from None
+            except BrokenProcessPool:
+                stopped = [run_dir(c) for f, c in futures.items() if not f.done() or
+                           f.exception() is not None]
+                raise RunError(f"a worker of the study died (killed from outside?); not "
+                               f"finished: {', '.join(stopped)}; the same command resumes "
+                               "them") from None
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+    if unfinished:
+        raise RunError(f"{len(unfinished)} runs did not finish ({', '.join(unfinished)}): "
+                       "they were interrupted; the same command resumes them")
 
 
 def random_success(scene, episodes=100, seed=0):
@@ -1995,7 +2159,10 @@ def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
     simple ones (the complex ones, the maze, a user's), the trajectory and novelty figures, and
     returns the rows of the results table."""
     runs = {scene: study_runs(cfg, scene, seeds) for scene in scenes}
-    todo = [c for r in runs.values() for cs in r.values() for c in cs if run_status(c) != "done"]
+    every = [c for r in runs.values() for cs in r.values() for c in cs]
+    todo = [c for c in every if run_status(c) != "done"]
+    print(f"the study: {len(every)} runs, {len(every) - len(todo)} of them done before "
+          f"(reused), {len(todo)} to train, {jobs} at a time", flush=True)
     run_all(todo, jobs)
     os.makedirs(fig_dir, exist_ok=True)
     table = []
@@ -2014,8 +2181,8 @@ def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
             table.append(dict(scene=scene, algo=algo, solved=[solved_at(m) for m in ms],
                               seeds=seeds, budget=cfg.total_timesteps, random=random,
                               paper=PAPER_STEPS.get(scene, {}).get(algo),
-                              final_return=np.mean([m[-1]["return_mean"] for m in ms]),
-                              final_len=np.mean([m[-1]["ep_len_mean"] for m in ms]),
+                              final_return=mean_of([m[-1]["return_mean"] for m in ms]),
+                              final_len=mean_of([m[-1]["ep_len_mean"] for m in ms]),
                               fell=sum(bool(solved_at(m)) and m[-1]["return_mean"] < FELL_BELOW
                                        for m in ms),
                               success=np.mean([evaluation(run_dir(c)) for c in by_algo[algo]])))
@@ -2026,6 +2193,12 @@ def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
 
 
 FELL_BELOW = 4.5   # a run that reached SOLVED_RETURN and ended below this fell back for good
+
+
+def mean_of(values):
+    """The mean of the values that exist (a run with no finished episode has none), or NaN."""
+    values = [v for v in values if not math.isnan(v)]
+    return float(np.mean(values)) if values else math.nan
 
 
 def results_markdown(table):
@@ -2043,8 +2216,10 @@ def results_markdown(table):
             f" (none within {r['budget'] / 1e6:g}M)")
         paper = f"{r['paper'] / 1e6:.2f}M" if r.get("paper") else \
             "not within 1M" if r["scene"] in PAPER_STEPS else "not in the paper"
+        final = ["-" if math.isnan(r[k]) else f"{r[k]:.{d}f}" for k, d in (("final_return", 2),
+                                                                           ("final_len", 0))]
         lines.append(f"| {r['scene']} | {r['algo']} | {len(got)}/{r['seeds']} | {steps} | "
-                     f"{paper} | {r['fell']} | {r['final_return']:.2f} | {r['final_len']:.0f} | "
+                     f"{paper} | {r['fell']} | {final[0]} | {final[1]} | "
                      f"{r['success']:.0%} | {r['random']:.0%} |")
     return "\n".join(lines) + "\n"
 
@@ -2134,6 +2309,7 @@ def benchmark(cfg, train_steps=51_200):
     for both algorithms with the given settings; training steps/s at 16, 32 and 64 envs with
     the same number of decisions per iteration."""
     import matplotlib
+    validate(cfg)
     print(f"machine: {os.cpu_count()} cores; torch {torch.__version__} on {cfg.torch_threads} "
           f"thread(s), numpy {np.__version__}, pymunk {pymunk.version}, "
           f"matplotlib {matplotlib.__version__}")
@@ -2287,6 +2463,17 @@ EXAMPLES = """examples:
   python rnd_ppo_agv.py --plot-scenes                 # figures/scene_<name>.png"""
 
 
+MAX_EVAL_EPISODES, MAX_GIF_EPISODES = 10_000, 20   # an episode is an env copy; a GIF 25 s
+
+
+def finite_float(text):
+    """A flag's float: a number that underflows to 0 (1e-400) is refused, not taken as 0."""
+    value = float(text)
+    if value == 0 and any(c in "123456789" for c in text.split("e")[0].split("E")[0]):
+        raise argparse.ArgumentTypeError(f"{text} is too small for a float (it would be 0)")
+    return value
+
+
 def flag_options(field):
     """argparse options of a Config field: the type of its annotation (a bool is --x/--no-x);
     not given, it stays unset, so that --resume can tell the given flags from the saved ones."""
@@ -2295,7 +2482,7 @@ def flag_options(field):
                "out": "runs/<scene>__<algo>__s<seed>"}.get(field.name, field.default)
     default = ", ".join(f"{a} {v:g}" for a, v in own.items()) if own else default
     kind = {"action": argparse.BooleanOptionalAction} if field_type(field) is bool else \
-        {"type": field_type(field)}
+        {"type": finite_float if field_type(field) is float else field_type(field)}
     return dict(dest=field.name, default=argparse.SUPPRESS,
                 help=f"{field.metadata['help']} (default: {default})", **kind)
 
@@ -2344,13 +2531,14 @@ def study(given, seeds, jobs):
     """--compare from the command line: check everything, train, draw, tabulate."""
     if "out" in given:
         raise ValueError("--compare writes runs/<scene>__<algo>__s<seed>/; drop --out")
-    if seeds < 1 or jobs < 1:
-        raise ValueError(f"--seeds and --jobs must be at least 1, got {seeds} and {jobs}")
+    if not (1 <= seeds <= 1000 and 1 <= jobs <= 64):
+        raise ValueError(f"--seeds must lie in 1..1000 and --jobs in 1..64, got {seeds} and "
+                         f"{jobs}")
     scenes = list(SCENES) if given.get("scene") == "all" else \
         [given.get("scene", Config.scene)]
     cfg = Config(**{**given, "total_timesteps": given.get("total_timesteps", STUDY_STEPS)})
-    for scene in scenes:
-        validate(dataclasses.replace(cfg, scene=scene))
+    for scene, algo in ((s, a) for s in scenes for a in ALGOS):
+        validate(dataclasses.replace(for_algo(cfg, algo), scene=scene))
     table = results_markdown(compare(cfg, scenes, seeds, jobs))
     tag = figure_tag(cfg, seeds) + ("" if scenes == list(SCENES) else "__" + "__".join(scenes))
     write_atomic(os.path.join("figures", f"results{tag}.md"), lambda f: f.write(table.encode()))
@@ -2363,8 +2551,11 @@ def main(argv=None):
     parser = build_parser()
     args = parser.parse_args(argv)
     given = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config) if f.name in args}
-    if (args.render or args.gif) and not args.eval:
+    if (args.render or args.gif) and args.eval is None:
         parser.error("--render and --gif draw a trained model: give --eval MODEL_PT too")
+    for flag, path in (("--eval", args.eval), ("--resume", args.resume)):
+        if path is not None and not path.strip():
+            parser.error(f"{flag} needs the path of a model.pt, got an empty one")
     try:
         if args.plot_scenes:
             for path in plot_scenes():
@@ -2375,10 +2566,12 @@ def main(argv=None):
             explain(Config(**given))
         elif args.compare:
             study(given, args.seeds, args.jobs)
-        elif args.eval:
-            episodes = args.episodes or (1 if args.gif else 100)
-            if episodes < 1:
-                raise ValueError(f"--episodes must be at least 1, got {episodes}")
+        elif args.eval is not None:
+            episodes = (1 if args.gif else 100) if args.episodes is None else args.episodes
+            most = MAX_GIF_EPISODES if args.gif else MAX_EVAL_EPISODES   # one env copy each
+            if not 1 <= episodes <= most:
+                raise ValueError(f"--episodes must lie in 1..{most:,} for "
+                                 f"{'--gif' if args.gif else '--eval'}, got {episodes}")
             folder = os.path.dirname(args.eval) or "."
             if (args.render or args.gif) and not os.access(folder, os.W_OK):
                 raise RunError(f"cannot write a figure in {folder}: the folder is read-only")
@@ -2398,8 +2591,9 @@ def main(argv=None):
                 fixed = set(given) - {"total_timesteps", "device", "torch_threads"}
                 if fixed:
                     raise ValueError(f"--resume keeps the run's settings; drop {sorted(fixed)}")
-                saved = load_checkpoint(args.resume)["config"]
-                cfg = Config(**{**saved, **given, "out": os.path.dirname(args.resume) or "."})
+                saved = load_checkpoint(args.resume)["config"]   # its device: this machine's
+                cfg = Config(**{**saved, "device": "auto", **given,
+                                "out": os.path.dirname(args.resume) or "."})
             else:
                 cfg = Config(**given)
             out = run(cfg, resume=args.resume, overwrite=args.overwrite, quiet=args.quiet)
@@ -2416,9 +2610,9 @@ def main(argv=None):
     except (RunError, FloatingPointError, OSError) as e:   # a fault at run time: one line
         print(f"error: {e}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt as e:   # 130 = 128 + SIGINT, as a shell reports it
+    except KeyboardInterrupt as e:   # 128 + the signal, as a shell reports it: SIGINT 130
         print(f"interrupted: {e}" if str(e) else "interrupted", file=sys.stderr)
-        return 130
+        return 128 + getattr(e, "signum", signal.SIGINT)
     return 0
 
 

@@ -1093,7 +1093,11 @@ def test_ctrl_c_saves_everything_and_exits_130_saying_how_to_continue(tmp_path):
     (["--device", "tpu"], "valid: auto, cpu, cuda"),
     (["--rnd-input", "rays"], "valid: all, position"),
     (["--value-heads", "3"], "value_heads must be 1 or 2"),
-    (["--seed", "-1"], "seed must be >= 0"),
+    (["--seed", "-1"], "seed must lie in 0..2^63-1"),
+    (["--seed", str(2 ** 64)], "seed must lie in 0..2^63-1"),
+    (["--beta", "inf"], "beta must be a finite number"),
+    (["--std-max", "1e-400"], "too small for a float"),
+    (["--adv-norm", "--batch-size", "1"], "batch_size must be at least 2"),
     (["--total-timesteps", "1000"], "leaves no training after the 2,048 warm-up steps"),
 ])
 def test_cli_refuses_bad_settings_before_training(argv, message, capsys, tmp_path):
@@ -1123,10 +1127,12 @@ def test_flags_take_the_type_of_their_default():
     assert agv.flag_options(field)["action"] is agv.argparse.BooleanOptionalAction
 
 
-def test_episode_gif_has_a_frame_per_stride_of_each_episode(finished_run, tmp_path):
+def test_episode_gif_has_a_frame_per_stride_of_each_episode(finished_run, tmp_path, monkeypatch):
     from PIL import Image
     model = copy_run(finished_run, tmp_path / "g") / "model.pt"
-    _, _, recorded = agv.record_episodes(str(model), episodes=2)
+    once = agv.record_episodes(str(model), episodes=2)
+    monkeypatch.setattr(agv, "record_episodes", lambda *args: once)   # animate's, recorded once
+    _, _, recorded = once
     lengths = [len(ep) for ep in recorded]               # steps + 1: the first obs and each next
     assert all(f["done"] == (t == len(ep) - 1) for ep in recorded for t, f in enumerate(ep))
     gif = tmp_path / "g" / "episode.gif"
@@ -1266,16 +1272,25 @@ def test_a_run_of_a_users_scene_resumes_from_the_layout_in_its_checkpoint(tmp_pa
     assert agv.load_policy(str(tmp_path / "model.pt"))[1] == room
 
 
-def test_metrics_keep_steps_as_exact_integers(tmp_path, monkeypatch):
+def test_steps_past_a_million_stay_exact_integers_through_resume(finished_run, tmp_path):
     row = dict.fromkeys(agv.METRICS, 0.5) | dict(global_step=1_002_048, episodes=100)
     line = agv.metrics_line(row)
     assert line.startswith("1002048,") and ",100," in line
-    cfg = tiny_config(tmp_path, total_timesteps=1_002_048)
-    tmp_path.joinpath("config.json").write_text(agv.json.dumps(dataclasses.asdict(cfg)))
-    tmp_path.joinpath("metrics.csv").write_text(agv.metrics_line(None) + line)
-    tmp_path.joinpath("model.pt").write_bytes(b"")
-    assert agv.read_metrics(tmp_path / "metrics.csv")[0]["global_step"] == 1_002_048
-    assert agv.run_status(cfg) == "done"
+    run = copy_run(finished_run, tmp_path / "run")   # moved on by a million steps, then resumed
+    ckpt = torch.load(run / "model.pt", weights_only=True)
+    ckpt["global_step"] += 1_000_000
+    ckpt["config"]["total_timesteps"] += 1_000_000
+    torch.save(ckpt, run / "model.pt")
+    rows = agv.read_metrics(run / "metrics.csv")
+    text = "".join(agv.metrics_line(r | dict(global_step=r["global_step"] + 1_000_000))
+                   for r in rows)
+    (run / "metrics.csv").write_text(agv.metrics_line(None) + text)
+    total = ckpt["global_step"] + 128
+    agv.run(agv.Config(**{**ckpt["config"], "total_timesteps": total, "out": str(run)}),
+            resume=str(run / "model.pt"), quiet=True)
+    after = (run / "metrics.csv").read_text().splitlines()
+    assert after[1:len(rows) + 1] == text.splitlines() and after[-1].startswith(f"{total},")
+    assert agv.read_metrics(run / "metrics.csv")[-1]["global_step"] == total
 
 
 def damaged(kind, good, path):
@@ -1362,7 +1377,7 @@ def test_two_writers_of_one_file_never_share_a_temporary_file(tmp_path):
     import multiprocessing
     path = str(tmp_path / "metrics.csv")
     texts = ["a" * 100_000, "b" * 100_000]
-    ctx = multiprocessing.get_context("spawn")
+    ctx = multiprocessing.get_context("fork")   # two processes of one pid space, started fast
     procs = [ctx.Process(target=write_many, args=(path, t)) for t in texts]
     for p in procs:
         p.start()
@@ -1558,8 +1573,240 @@ def test_checkpoint_holds_only_plain_types(tmp_path):
     walk(ckpt, "ckpt")
 
 
+# What happens when ... a second process, a signal, another run's checkpoint, a damaged file
+
+def test_a_second_writer_of_a_run_is_refused_naming_the_first_and_a_dead_one_blocks_no_one(
+        tmp_path, monkeypatch, capsys):
+    cfg, real, refusals = tiny_config(tmp_path / "run"), agv.train, []
+
+    def second_writer_meanwhile(*args):   # while the first run trains, a second one starts
+        for record in real(*args):
+            try:
+                agv.run(dataclasses.replace(cfg, seed=2), overwrite=True, quiet=True)
+            except agv.RunError as e:
+                refusals.append(str(e))
+            yield record
+    monkeypatch.setattr(agv, "train", second_writer_meanwhile)
+    agv.run(cfg, quiet=True)
+    assert refusals and all(f"another process (pid {os.getpid()})" in r for r in refusals)
+    assert agv.read_metrics(tmp_path / "run" / "metrics.csv")[0]["global_step"] == 64 + 128
+    monkeypatch.setattr(agv, "train", real)
+    holder = subprocess.Popen([sys.executable, "-c", "import fcntl, sys, time; f = open(sys.argv"
+                               "[1], 'a+'); fcntl.flock(f, fcntl.LOCK_EX); print(1, flush=True); "
+                               "time.sleep(60)", str(tmp_path / "run" / agv.LOCK)],
+                              stdout=subprocess.PIPE, text=True)
+    holder.stdout.readline()   # it holds the lock
+    assert agv.main(["--resume", str(tmp_path / "run" / "model.pt"), "--total-timesteps",
+                     str(64 + 4 * 128), "--quiet"]) == 1
+    assert "is being written by another process" in one_error_line(capsys)
+    holder.kill()   # kill -9: the kernel releases its lock
+    holder.wait()
+    assert agv.main(["--resume", str(tmp_path / "run" / "model.pt"), "--total-timesteps",
+                     str(64 + 4 * 128), "--quiet"]) == 0
+
+
+def signal_during(monkeypatch, when, *signals):
+    """Send `signals` to this process at the first call of agv.`when` (a slow one)."""
+    real, sent = getattr(agv, when), []
+
+    def slowed(*args, **kw):
+        if not sent:
+            for s in signals:
+                sent.append(os.kill(os.getpid(), s))
+                time.sleep(0.03)
+        time.sleep(0.1)
+        return real(*args, **kw)
+    monkeypatch.setattr(agv, when, slowed)
+
+
+def test_a_second_ctrl_c_during_the_last_save_waits_for_it(tmp_path, monkeypatch, capsys):
+    real_train = agv.train
+
+    def ctrl_c_after_one_iteration(*args):
+        for record in real_train(*args):
+            signal_during(monkeypatch, "write_atomic", signal.SIGINT)   # in the final save
+            os.kill(os.getpid(), signal.SIGINT)
+            yield record
+    monkeypatch.setattr(agv, "train", ctrl_c_after_one_iteration)
+    assert agv.main(["--out", str(tmp_path), "--quiet", "--total-timesteps", "100000",
+                     *[f"--{k.replace('_', '-')}={v}" for k, v in TINY.items()]]) == 130
+    assert "continue with" in capsys.readouterr().err
+    ckpt = torch.load(tmp_path / "model.pt", weights_only=True)
+    assert ckpt["global_step"] == 64 + 128 and (tmp_path / "curves.png").exists()
+    assert not [p for p in os.listdir(tmp_path) if ".tmp" in p]
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP])
+def test_sigterm_and_sighup_save_the_run_and_exit_with_128_plus_the_signal(signum, tmp_path,
+                                                                          monkeypatch, capsys):
+    real_train = agv.train
+
+    def signal_after_two_iterations(*args):
+        for k, record in enumerate(real_train(*args)):
+            if k == 1:
+                os.kill(os.getpid(), signum)
+            yield record
+    monkeypatch.setattr(agv, "train", signal_after_two_iterations)
+    assert agv.main(["--out", str(tmp_path), "--quiet", "--total-timesteps", "100000",
+                     *[f"--{k.replace('_', '-')}={v}" for k, v in TINY.items()]]) == 128 + signum
+    assert torch.load(tmp_path / "model.pt", weights_only=True)["global_step"] == 64 + 2 * 128
+    assert "continue with" in capsys.readouterr().err
+
+
+def test_a_checkpoint_resumes_only_into_its_own_run(finished_run, tmp_path, capsys):
+    other = tmp_path / "other"
+    agv.run(tiny_config(other, scene="simple_dynamic", algo="ppo", seed=3), quiet=True)
+    mine = copy_run(finished_run, tmp_path / "mine")
+    before = files_of(mine)
+    (mine / "model.pt").write_bytes((other / "model.pt").read_bytes())   # cp A/model.pt B/
+    assert agv.main(["--resume", str(mine / "model.pt"), "--total-timesteps", "5000"]) == 1
+    assert "is not the run of" in (err := one_error_line(capsys)) and "algo" in err
+    assert files_of(mine) == {**before, "model.pt": (other / "model.pt").read_bytes()}
+    same = copy_run(finished_run, tmp_path / "same")   # same settings, but a step never logged
+    ckpt = torch.load(same / "model.pt", weights_only=True)
+    torch.save({**ckpt, "global_step": ckpt["global_step"] - 5}, same / "model.pt")
+    assert agv.main(["--resume", str(same / "model.pt"), "--total-timesteps", "5000"]) == 1
+    assert "never logged" in one_error_line(capsys)
+
+
+def test_a_damaged_metrics_csv_is_named_and_overwrite_still_starts_again(finished_run, tmp_path,
+                                                                         capsys):
+    run = copy_run(finished_run, tmp_path / "run")
+    argv = ["--out", str(run), "--quiet", "--total-timesteps", str(64 + 128),
+            *[f"--{k.replace('_', '-')}={v}" for k, v in TINY.items()]]
+    for damage in (b"", b"global_step,wall_s\n1,x\n", bytes(range(256))):
+        (run / "metrics.csv").write_bytes(damage)
+        assert agv.main(argv) == 1
+        assert "metrics.csv is damaged" in one_error_line(capsys)
+    assert agv.main(argv + ["--overwrite"]) == 0
+    capsys.readouterr()
+    (run / "metrics.csv").unlink()
+    (run / "metrics.csv").mkdir()   # not a file: refused before config.json is written again
+    config = (run / "config.json").read_bytes()
+    assert agv.main(argv + ["--overwrite"]) == 1
+    assert "is not a file" in one_error_line(capsys) and (run / "config.json").read_bytes() == config
+
+
+@pytest.mark.parametrize("bad", [dict(scene=[1, 2]), dict(config=3), dict(global_step="5"),
+                                 dict(global_step=-5000), dict(torch_rng=[1, 2]),
+                                 dict(rng={"state": 1}), dict(episodes=[[1, 2]])])
+def test_a_checkpoint_s_values_are_checked_not_only_its_keys(bad, finished_run, tmp_path, capsys):
+    ckpt = torch.load(finished_run / "model.pt", weights_only=True)
+    torch.save({**ckpt, **bad}, tmp_path / "model.pt")
+    for action in (["--eval", str(tmp_path / "model.pt")],
+                   ["--resume", str(tmp_path / "model.pt"), "--total-timesteps", "5000"]):
+        assert agv.main(action) == 1
+        assert str(tmp_path / "model.pt") in one_error_line(capsys)
+    assert os.listdir(tmp_path) == ["model.pt"]
+
+
+def test_a_model_trained_on_a_gpu_evaluates_and_resumes_on_a_cpu(finished_run, tmp_path):
+    run = copy_run(finished_run, tmp_path / "run")
+    ckpt = torch.load(run / "model.pt", weights_only=True)
+    torch.save({**ckpt, "config": {**ckpt["config"], "device": "cuda"}}, run / "model.pt")
+    assert agv.evaluate(str(run / "model.pt"), episodes=2)["success"].shape == (2,)
+    assert agv.main(["--resume", str(run / "model.pt"), "--total-timesteps",
+                     str(ckpt["global_step"] + 128), "--quiet"]) == 0
+
+
+def test_resuming_through_a_symlink_keeps_the_link(finished_run, tmp_path):
+    run = copy_run(finished_run, tmp_path / "run")
+    (run / "model.pt").rename(run / "real.pt")
+    (run / "model.pt").symlink_to("real.pt")
+    step = torch.load(run / "real.pt", weights_only=True)["global_step"]
+    assert agv.main(["--resume", str(run / "model.pt"), "--total-timesteps", str(step + 128),
+                     "--quiet"]) == 0
+    assert (run / "model.pt").is_symlink()
+    assert torch.load(run / "real.pt", weights_only=True)["global_step"] == step + 128
+
+
+real_record = agv.record_episodes
+
+
+def test_ctrl_c_during_the_gif_leaves_no_temporary_file(finished_run, tmp_path, monkeypatch):
+    from matplotlib.animation import PillowWriter
+    run, frames, real_grab = copy_run(finished_run, tmp_path / "run"), [], PillowWriter.grab_frame
+
+    def ctrl_c_at_the_third_frame(self, **kw):
+        frames.append(1)
+        if len(frames) == 3:
+            raise KeyboardInterrupt
+        real_grab(self, **kw)
+    monkeypatch.setattr(PillowWriter, "grab_frame", ctrl_c_at_the_third_frame)
+    def ten_steps(*args):   # the first ten steps of the episode are enough to draw
+        cfg, scene, recorded = real_record(*args)
+        return cfg, scene, [recorded[0][:10]]
+    monkeypatch.setattr(agv, "record_episodes", ten_steps)
+    assert agv.main(["--eval", str(run / "model.pt"), "--gif"]) == 130
+    assert not [p for p in os.listdir(run) if "tmp" in p or p == "episode.gif"]
+
+
+def test_a_run_counts_as_done_only_when_its_model_is_at_the_end(finished_run, tmp_path):
+    run = copy_run(finished_run, tmp_path / "run")
+    cfg = agv.Config(**{**agv.read_json(run / "config.json"), "out": str(run)})
+    (run / "config.json").write_text(agv.json.dumps(dataclasses.asdict(cfg)))
+    assert agv.run_status(cfg) == "done"
+    rate = agv.evaluation(str(run), episodes=2)
+    assert agv.read_json(run / "eval.json") == dict(success_rate=rate, global_step=64 + 8 * 128,
+                                                    episodes=2)
+    # the last metrics row is at the end, but model.pt is not: the final save never happened
+    (run / "model.pt").write_bytes((run / "model_50pct.pt").read_bytes())
+    assert agv.run_status(cfg) == "partial"
+    agv.evaluation(str(run), episodes=2)   # rates the model that is there now
+    assert agv.read_json(run / "eval.json")["global_step"] == 64 + 4 * 128
+
+
+def study_command(tmp_path, total):
+    return subprocess.Popen(
+        [sys.executable, os.path.abspath(agv.__file__), "--compare", "--scene", "simple_static",
+         "--seeds", "1", "--total-timesteps", str(total),
+         *[f"--{k.replace('_', '-')}={v}" for k, v in TINY.items()]],
+        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def worker_pids(tmp_path, study):
+    """The pids in the study's run.lock files, once both runs are training."""
+    deadline, pids = time.time() + 60, []
+    while len(pids) < 2 and time.time() < deadline:
+        locks = list(tmp_path.glob("runs/*/run.lock"))
+        pids = [int(p.read_text()) for p in locks if p.read_text().strip().isdigit()]
+        time.sleep(0.2)
+    assert len(pids) == 2 and study.pid not in pids, pids
+    return pids
+
+
+@slow
+def test_a_study_names_a_run_it_did_not_finish_and_ends_with_its_workers(tmp_path):
+    study = study_command(tmp_path, 150_000)   # a worker interrupted: no table, exit 1
+    os.kill(worker_pids(tmp_path, study)[0], signal.SIGINT)
+    output, _ = study.communicate(timeout=120)
+    assert study.returncode == 1 and "did not finish" in output and "| scene |" not in output
+    study = study_command(tmp_path, 150_000)   # kill -9 the study: its workers end with it
+    pids = worker_pids(tmp_path, study)
+    study.kill()
+    study.wait()
+    deadline = time.time() + 30
+    while any(os.path.exists(f"/proc/{p}") and "Z" not in open(f"/proc/{p}/stat").read().split()[2]
+              for p in pids) and time.time() < deadline:
+        time.sleep(0.2)
+    assert time.time() < deadline, "the workers outlived their study"
+    study = study_command(tmp_path, 150_000)   # the same command goes on, each step once
+    output, _ = study.communicate(timeout=300)
+    assert study.returncode == 0 and "| simple_static | ppo |" in output, output
+    for algo in agv.ALGOS:
+        steps = [r["global_step"] for r in agv.read_metrics(
+            next(tmp_path.glob(f"runs/simple_static__{algo}__s1__*/metrics.csv")))]
+        assert steps == sorted(set(steps)) and steps[-1] >= 150_000
+
+
 @pytest.mark.parametrize("argv, message", [
-    (["--compare", "--seeds", "0"], "--seeds and --jobs must be at least 1"),
+    (["--compare", "--seeds", "0"], "--seeds must lie in 1..1000"),
+    (["--compare", "--seeds", "100000000"], "--seeds must lie in 1..1000"),
+    (["--eval", "x/model.pt", "--episodes", "0"], "--episodes must lie in 1..10,000"),
+    (["--eval", "x/model.pt", "--episodes", "1000000"], "--episodes must lie in 1..10,000"),
+    (["--eval", "x/model.pt", "--gif", "--episodes", "0"], "--episodes must lie in 1..20"),
+    (["--eval", ""], "--eval needs the path of a model.pt"),
+    (["--resume", ""], "--resume needs the path of a model.pt"),
     (["--compare", "--scene", "warehouse"], "valid scenes: simple_static"),
     (["--compare", "--out", "x"], "drop --out"),
     (["--resume", "x/model.pt", "--beta", "2"], "drop ['beta']"),
