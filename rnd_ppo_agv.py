@@ -180,7 +180,6 @@ class Scene:
     ray_length: float
 
 
-
     @property
     def boxes(self):
         """Every obstacle as (x_min, z_min, x_max, z_max): the four walls, then the shelves."""
@@ -983,6 +982,16 @@ def field_type(field):
     return {"int": int, "float": float, "str": str, "bool": bool}.get(field.type, field.type)
 
 
+LIMITS = {**dict.fromkeys(("total_timesteps", "num_envs", "num_steps", "epochs", "batch_size",
+                           "hidden", "layers", "rnd_hidden", "rnd_k", "torch_threads"), (1, None)),
+          **dict.fromkeys(("n_pre", "warmup_steps", "alpha", "beta", "lr", "rnd_lr", "ent_coef",
+                           "vf_coef", "max_grad_norm", "clip_eps", "bound_coef", "r_i_window",
+                           "std_max"), (0, None)),
+          **dict.fromkeys(("gamma", "gamma_i", "gae_lambda"), (0, 1)), "seed": (0, 2 ** 63 - 1)}
+CHOICES = dict(algo=("rnd_ppo", "ppo"), value_heads=(1, 2), rnd_input=tuple(RND_INPUTS),
+               device=("auto", "cpu", "cuda"))
+
+
 def validate(cfg, scene=None):
     """Refuse settings that cannot train, before anything is written, naming the valid choices.
     `scene`: the layout a resumed run trained on (its checkpoint's), which need not be in SCENES."""
@@ -992,46 +1001,29 @@ def validate(cfg, scene=None):
         allowed = (int, float) if kind is float else kind   # lr 1 is a float too
         if not isinstance(value, allowed) or isinstance(value, bool) != (kind is bool):
             problems.append(f"{field.name} must be of type {kind.__name__}, got {value!r}")
-    if not problems:
-        problems = [f"{f.name} must be a finite number, got {getattr(cfg, f.name)}" for f in
-                    dataclasses.fields(Config) if field_type(f) is float
-                    and not math.isfinite(getattr(cfg, f.name))]
+        elif kind is float and not math.isfinite(value):
+            problems.append(f"{field.name} must be a finite number, got {value}")
     if problems:
         raise ValueError("invalid settings:\n  " + "\n  ".join(problems))
-    if not 0 <= cfg.seed < 2 ** 63:
-        problems.append(f"seed must lie in 0..2^63-1 (torch's and numpy's range), got {cfg.seed}")
-    if cfg.adv_norm and cfg.batch_size < 2:
-        problems.append("adv_norm divides by a minibatch's std: batch_size must be at least 2")
+    for name, (low, high) in LIMITS.items():
+        value = getattr(cfg, name)
+        if not (low <= value and (high is None or value <= high)):
+            problems.append(f"{name} must be at least {low}, got {value}" if high is None else
+                            f"{name} must lie in [{low}, {'2^63-1' if name == 'seed' else high}]"
+                            f", got {value}")
+    problems += [f"unknown {name} {getattr(cfg, name)!r}; valid: {', '.join(map(str, valid))}"
+                 for name, valid in CHOICES.items() if getattr(cfg, name) not in valid]
     if cfg.scene not in SCENES and (scene is None or scene.name != cfg.scene):
         problems.append(f"unknown scene {cfg.scene!r}; valid scenes: {', '.join(SCENES)}")
     else:
         try:
             check_scene(scene or SCENES[cfg.scene])
-        except ValueError as e:
+        except ValueError as e:   # a user's scene that makes no sense
             problems.append(str(e))
-    if cfg.algo not in ("rnd_ppo", "ppo"):
-        problems.append(f"unknown algo {cfg.algo!r}; valid: rnd_ppo, ppo")
-    if cfg.value_heads not in (1, 2):
-        problems.append(f"value_heads must be 1 or 2, got {cfg.value_heads}")
-    if cfg.rnd_input not in RND_INPUTS:
-        problems.append(f"unknown rnd_input {cfg.rnd_input!r}; valid: {', '.join(RND_INPUTS)}")
-    if cfg.device not in ("auto", "cpu", "cuda"):
-        problems.append(f"unknown device {cfg.device!r}; valid: auto, cpu, cuda")
-    elif cfg.device == "cuda" and not torch.cuda.is_available():
+    if cfg.device == "cuda" and not torch.cuda.is_available():
         problems.append("device cuda was asked for, but torch sees no CUDA device")
-    for name in ("total_timesteps", "num_envs", "num_steps", "epochs", "batch_size", "hidden",
-                 "layers", "rnd_hidden", "rnd_k", "torch_threads"):
-        if getattr(cfg, name) < 1:
-            problems.append(f"{name} must be at least 1, got {getattr(cfg, name)}")
-    for name in ("n_pre", "warmup_steps", "alpha", "beta", "lr", "rnd_lr", "ent_coef",
-                 "vf_coef", "max_grad_norm", "clip_eps", "bound_coef", "r_i_window"):
-        if not getattr(cfg, name) >= 0:
-            problems.append(f"{name} must be >= 0, got {getattr(cfg, name)}")
-    if not cfg.std_max >= 0:
-        problems.append(f"std_max must be >= 0 (0: no cap), got {cfg.std_max}")
-    for name in ("gamma", "gamma_i", "gae_lambda"):
-        if not 0 <= getattr(cfg, name) <= 1:
-            problems.append(f"{name} must lie in [0, 1], got {getattr(cfg, name)}")
+    if cfg.adv_norm and cfg.batch_size < 2:
+        problems.append("adv_norm divides by a minibatch's std: batch_size must be at least 2")
     if cfg.batch_size > cfg.num_envs * cfg.num_steps:
         problems.append(f"batch_size {cfg.batch_size} is larger than the rollout T_m "
                         f"(num_envs x num_steps = {cfg.num_envs * cfg.num_steps})")
@@ -1049,31 +1041,30 @@ def check_scene(scene):
     as_tuples = lambda x: tuple(map(as_tuples, x)) if isinstance(x, (list, tuple)) else x
     scene = dataclasses.replace(scene, **{k: as_tuples(getattr(scene, k)) for k in
                                           ("start", "targets", "shelves")})
-    half = scene.side / 2
+    bad = lambda text: ValueError(f"scene {scene.name!r}: {text}")
     try:
-        finite = np.isfinite(np.array([scene.side, scene.ray_length, *scene.start, *np.ravel(
-            scene.targets), *np.ravel(scene.shelves)], dtype=float)).all()
+        numbers = np.array([scene.side, scene.ray_length, *scene.start, *np.ravel(scene.targets),
+                            *np.ravel(scene.shelves)], dtype=float)
     except (TypeError, ValueError):   # not numbers at all
-        finite = False
-    if not finite:
-        raise ValueError(f"scene {scene.name!r}: sizes and coordinates must be finite "
-                         "numbers (no NaN or inf)")
+        numbers = np.array([np.nan])
+    if not np.isfinite(numbers).all():
+        raise bad("sizes and coordinates must be finite numbers (no NaN or inf)")
     if not isinstance(scene.max_steps, int) or isinstance(scene.max_steps, bool):
-        raise ValueError(f"scene {scene.name!r}: max_steps must be an integer, got "
-                         f"{scene.max_steps!r}")
+        raise bad(f"max_steps must be an integer, got {scene.max_steps!r}")
     if scene.side <= 0 or scene.max_steps <= 0 or scene.ray_length <= 0 or not scene.targets:
-        raise ValueError(f"scene {scene.name!r}: side, max_steps and ray_length must be "
-                         "positive and there must be at least one target spot")
+        raise bad("side, max_steps and ray_length must be positive and there must be at least "
+                  "one target spot")
+    half = scene.side / 2
     for x0, z0, x1, z1 in scene.shelves:
         if not (-half <= x0 < x1 <= half and -half <= z0 < z1 <= half):
-            raise ValueError(f"scene {scene.name!r}: shelf {(x0, z0, x1, z1)} must have "
-                             f"x_min < x_max, z_min < z_max and lie inside +-{half}")
+            raise bad(f"shelf {(x0, z0, x1, z1)} must have x_min < x_max, z_min < z_max and lie "
+                      f"inside +-{half}")
     for what, (x, z), r in [("start", scene.start, AGV_RADIUS)] + \
             [("target", t, TARGET_RADIUS) for t in scene.targets]:
         if abs(x) > half - r or abs(z) > half - r:
-            raise ValueError(f"scene {scene.name!r}: {what} {(x, z)} is not inside the walls")
+            raise bad(f"{what} {(x, z)} is not inside the walls")
         if any(box_distance((x, z), s) < r for s in scene.shelves):
-            raise ValueError(f"scene {scene.name!r}: {what} {(x, z)} overlaps a shelf")
+            raise bad(f"{what} {(x, z)} overlaps a shelf")
     return scene
 
 
@@ -1127,7 +1118,7 @@ def box_distance(point, box):
 
 
 # =============================================================================================
-# Run files: config.json, metrics.csv, checkpoints, resume, interrupts (run())
+# Run files: config.json, metrics.csv, checkpoints, resume, signals (run())
 # =============================================================================================
 # Just shuttling the bookkeeping away from train(), as nanoGPT does.
 
@@ -1143,6 +1134,9 @@ METRICS = ("global_step", "wall_s", "sps", "return_mean", "ep_len_mean", "succes
 SNAPSHOTS = (25, 50, 75)  # percent of training at which a copy of model.pt is kept
 CHECKPOINT_EVERY = 50     # iterations between two writes of model.pt (also at the end)
 PARTS = ("agent", "rnd", "opt", "rnd_opt", "obs_norm", "r_e_norm", "r_i_norm")   # of state
+RUN_FILES = ("config.json", "metrics.csv", "model.pt", "model_*pct.pt", "model_step*.pt",
+             "curves.png", "eval.json", "trajectories.png", "episode.gif", "*.tmp", "*.tmp.gif")
+LOCK = "run.lock"   # held by the one process that writes the directory (RunFiles.take_lock)
 
 
 class RunError(Exception):
@@ -1158,25 +1152,19 @@ class Interrupted(KeyboardInterrupt):
         self.signum = signum
 
 
-RUN_FILES = ("config.json", "metrics.csv", "model.pt", "model_*pct.pt", "model_step*.pt",
-             "curves.png", "eval.json", "trajectories.png", "episode.gif", "*.tmp", "*.tmp.gif")
-LOCK = "run.lock"   # held by the one process that writes the directory (RunFiles.start)
-
-
 def run(cfg, resume=None, overwrite=False, quiet=False):
     """Trains cfg with train() (Algorithm 1) and keeps its records in the run directory, which
     it returns: config.json, a metrics.csv row per iteration, model.pt every CHECKPOINT_EVERY
     iterations and at the end, curves.png. `resume` is a model.pt whose run goes on, in its
     own directory. A new run refuses a directory that holds a run, unless `overwrite`.
 
-    Ctrl-C finishes the current iteration, saves everything and raises Interrupted, which says
-    how to continue; a NaN or inf in a loss raises FloatingPointError naming it, after saving
-    the last good iteration to model.pt. A bad file or place raises RunError. Nothing is
-    written before every setting and file has been checked.
+    A signal finishes the current iteration, saves everything and raises Interrupted, which
+    says how to continue; a NaN or inf in a loss raises FloatingPointError naming it, after
+    saving the last good iteration. A bad file or place raises RunError. Nothing is written
+    before every setting and file has been checked.
     """
-    start = load_checkpoint(resume) if resume else None
+    start = load_checkpoint(resume, fit=True) if resume else None
     if resume:
-        check_fits(start, resume)
         cfg = dataclasses.replace(cfg, out=resume_dir(cfg, resume))
     validate(cfg, scene_from_dict(start["scene"]) if start else None)
     files = RunFiles(cfg, quiet)
@@ -1198,16 +1186,15 @@ def metrics_of(record, cfg):
     for step in record["updates"][-1]:
         log_ratio = step["logp"] - step["logp_old"]
         kls.append(((log_ratio.exp() - 1) - log_ratio).mean().item())
-    rnd_on = cfg.algo == "rnd_ppo"
     return dict(
         r_i_mean=float(record["r_i"].mean()), policy_loss=last["policy_loss"].item(),
         value_loss=last["value_loss"].item(), rnd_loss=record["rnd_losses"][-1].item()
-        if record["rnd_losses"] else float("nan"), entropy=last["entropy"].item(),
+        if record["rnd_losses"] else math.nan, entropy=last["entropy"].item(),
         approx_kl=float(np.mean(kls)), lr=record["lr"],
         clip_frac=float((np.abs(record["a"]) > 1).mean()), mu_abs=record["mu"].abs().mean().item(),
         std=record["std"].mean().item(),
         r_e_scale=float(state["r_e_norm"].scale) if cfg.norm_r_e else 1.0,
-        r_i_scale=float(state["r_i_norm"].scale) if rnd_on else float("nan"),
+        r_i_scale=float(state["r_i_norm"].scale) if cfg.algo == "rnd_ppo" else math.nan,
         r_e_hat_max=float(np.abs(record["r_e_hat"]).max()),
         r_i_hat_max=float(np.abs(record["r_i_hat"]).max()),
         explained_var=explained_variance(record["ret"].sum(-1), record["v"].sum(-1)))
@@ -1234,26 +1221,27 @@ def check_finite(record, step):
 class RunFiles:
     """Everything run() writes, in run_dir(cfg): config.json at the start, one metrics.csv
     row appended per iteration, model.pt every CHECKPOINT_EVERY iterations and on leaving the
-    `with` block (the end, Ctrl-C, a NaN stop), model_25pct.pt ... at the iteration that passes
-    25 % ... of total_timesteps, curves.png at the end."""
+    `with` block (the end, a signal, a NaN stop), model_25pct.pt ... at the iteration that
+    passes 25 % ... of total_timesteps, curves.png at the end."""
 
     def __init__(self, cfg, quiet):
         self.cfg, self.quiet, self.out = cfg, quiet, run_dir(cfg)
         self.metrics = os.path.join(self.out, "metrics.csv")
-        self.t0, self.wall0, self.step0, self.step, self.iteration = time.perf_counter(), 0.0, 0, 0, 0
+        self.t0, self.wall0, self.step0, self.step = time.perf_counter(), 0.0, 0, 0
         self.rows, self.last_good = [], None   # last_good: the last finished iteration's state
         self.episodes = collections.deque(maxlen=EPISODE_WINDOW)   # (return, length, reached)
         self.settings, self.lock, self.stop = None, None, {"now": 0, "saving": False}
+        self.terminal = not quiet and sys.stdout.isatty()   # one progress line, refreshed
 
     def start(self, resume, ckpt, overwrite):
         """Lock, check, then write: a fresh run refuses a directory that holds a run (unless
         `overwrite`: then it removes RUN_FILES), a resumed one refuses another run's checkpoint
         and to rewind its own. Only config.json and metrics.csv are written here."""
-        model = snapshot_path(self.out, 100)
+        model, config = snapshot_path(self.out, 100), os.path.join(self.out, "config.json")
         if os.path.exists(self.out) and not os.path.isdir(self.out):
             raise RunError(f"the run directory {self.out!r} is a file")
         self.take_lock()
-        for path in (self.metrics, os.path.join(self.out, "config.json")):
+        for path in (self.metrics, config):
             if os.path.exists(path) and not os.path.isfile(path):
                 raise RunError(f"{path} is not a file; move it out of the way")
         held = [] if overwrite and resume is None else read_metrics(self.metrics)
@@ -1267,29 +1255,19 @@ class RunFiles:
             dataclasses.asdict(scene))))   # the scene's tuples as lists
         if ckpt is not None:
             self.step = self.step0 = ckpt["global_step"]
-            if self.step0 >= self.cfg.total_timesteps:
-                raise RunError(f"{resume} is at step {self.step0:,}, at or past total_timesteps "
-                               f"{self.cfg.total_timesteps:,}; give a larger --total-timesteps "
-                               "to extend it")
-            self.check_own_run(resume, ckpt, held)
-            if os.path.exists(model) and not os.path.samefile(resume, model):
-                ahead = load_checkpoint(model)["global_step"]
-                if ahead > self.step0:
-                    raise RunError(f"{resume} is at step {self.step0:,}, but its run went on to "
-                                   f"step {ahead:,} ({model}): resuming would drop what came "
-                                   "after; copy it into a new directory to branch off there")
+            self.check_own_run(resume, ckpt, held, config)
         # eval.json rates a model that now trains on; --overwrite removes the old run entirely
         for pattern in RUN_FILES if overwrite and resume is None else ("eval.json",):
             for path in glob.glob(os.path.join(glob.escape(self.out), pattern)):
                 os.remove(path)
-        write_atomic(os.path.join(self.out, "config.json"), lambda f: f.write(
-            json.dumps(dataclasses.asdict(self.cfg), indent=2).encode()))
+        write_atomic(config, lambda f: f.write(json.dumps(dataclasses.asdict(self.cfg),
+                                                          indent=2).encode()))
         if ckpt is not None:
             self.wall0 = ckpt["wall_s"]
             self.episodes.extend(map(tuple, ckpt["episodes"]))
             self.rows = [r for r in held if r["global_step"] <= self.step0]
             if ckpt["config"]["total_timesteps"] != self.cfg.total_timesteps:
-                self.extend(ckpt["config"]["total_timesteps"])
+                self.new_length(ckpt["config"]["total_timesteps"])
         write_atomic(self.metrics, lambda f: f.write("".join(
             map(metrics_line, [None] + self.rows)).encode()))
 
@@ -1298,12 +1276,9 @@ class RunFiles:
         the process ends, however it ends (so a killed run's lock blocks no one)."""
         try:
             os.makedirs(self.out, exist_ok=True)
-        except OSError as e:
-            raise RunError(f"cannot make the run directory {self.out!r}: {e.strerror}") from None
-        try:
             self.lock = open(os.path.join(self.out, LOCK), "a+")
         except OSError as e:
-            raise RunError(f"cannot write in the run directory {self.out!r}: "
+            raise RunError(f"cannot make the run directory {self.out!r} or write in it: "
                            f"{e.strerror}") from None
         try:
             fcntl.flock(self.lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -1316,27 +1291,35 @@ class RunFiles:
         self.lock.write(str(os.getpid()))
         self.lock.flush()
 
-    def check_own_run(self, resume, ckpt, held):
-        """A checkpoint goes on only in its own run: its settings those of config.json (but
-        for where and how long it runs), its step a row of metrics.csv."""
-        mine = os.path.join(self.out, "config.json")
-        free = ("total_timesteps", "device", "torch_threads", "out")
-        if os.path.isfile(mine):
-            on_disk = read_json(mine)
-            differ = sorted(k for k in set(on_disk) | set(ckpt["config"]) if k not in free
-                            and on_disk.get(k) != ckpt["config"].get(k))
-            if differ:
-                raise RunError(f"{resume} is not the run of {mine}: they differ in "
-                               f"{', '.join(differ)}; resume it in a directory of its own")
+    def check_own_run(self, resume, ckpt, held, config):
+        """A checkpoint goes on only in its own run, and only forwards: its settings those of
+        config.json (but for where and how long it runs), its step a row of metrics.csv, not
+        behind the directory's model.pt, and short of total_timesteps."""
+        free, model = ("total_timesteps", "device", "torch_threads", "out"), snapshot_path(
+            self.out, 100)
+        on_disk = read_json(config) if os.path.isfile(config) else ckpt["config"]
+        differ = sorted(k for k in set(on_disk) | set(ckpt["config"]) if k not in free
+                        and on_disk.get(k) != ckpt["config"].get(k))
+        if differ:
+            raise RunError(f"{resume} is not the run of {config}: they differ in "
+                           f"{', '.join(differ)}; resume it in a directory of its own")
         if held and self.step0 not in [r["global_step"] for r in held]:
             raise RunError(f"{resume} is at step {self.step0:,}, a step that {self.metrics} "
                            "never logged: it is not this directory's run")
+        if self.step0 >= self.cfg.total_timesteps:
+            raise RunError(f"{resume} is at step {self.step0:,}, at or past total_timesteps "
+                           f"{self.cfg.total_timesteps:,}; give a larger --total-timesteps")
+        ahead = load_checkpoint(model)["global_step"] if os.path.exists(model) and \
+            not os.path.samefile(resume, model) else 0
+        if ahead > self.step0:
+            raise RunError(f"{resume} is at step {self.step0:,}, but its run went on to step "
+                           f"{ahead:,} ({model}): resuming would drop what came after; copy "
+                           "it into a new directory to branch off there")
 
-    def extend(self, old_total):
+    def new_length(self, old_total):
         """A resumed run with a new total_timesteps goes on as if it had been planned that long:
-        with --lr-decay the learning rate is the new length's schedule (so it rises where the
-        run resumes), and new snapshots are taken at 25 % ... of the new length. The old ones,
-        taken at 25 % ... of the old length, are renamed model_step<step>.pt."""
+        with --lr-decay the learning rate is the new length's schedule, and new snapshots are
+        taken at 25 % ... of it. The old ones are renamed model_step<step>.pt."""
         for pct in SNAPSHOTS:
             path = snapshot_path(self.out, pct)
             if os.path.exists(path):
@@ -1345,23 +1328,21 @@ class RunFiles:
         if not self.quiet:
             lr = (f"the learning rate follows the new length's schedule "
                   f"({learning_rate(self.cfg, self.step0):.3g} now); " if self.cfg.lr_decay else "")
-            print(f"changing the run's length from {old_total:,} to "
-                  f"{self.cfg.total_timesteps:,} steps: {lr}the snapshots of the old length are "
-                  "now model_step<step>.pt", flush=True)
+            print(f"changing the run's length from {old_total:,} to {self.cfg.total_timesteps:,}"
+                  f" steps: {lr}the old snapshots are now model_step<step>.pt", flush=True)
 
     def log(self, record):
-        """One iteration done: a metrics row, maybe a progress line, checkpoints when due."""
-        global_step = record["global_step"]
+        """One iteration done: a metrics row, a progress line, checkpoints when due."""
+        global_step, total = record["global_step"], self.cfg.total_timesteps
         check_finite(record, self.step)
         self.episodes.extend(record["episodes"])
         elapsed = time.perf_counter() - self.t0
         ep = np.array(self.episodes, dtype=float).reshape(-1, 3)
+        mean = lambda k: ep[:, k].mean() if len(ep) else math.nan
         row = dict(global_step=global_step, wall_s=self.wall0 + elapsed,
-                   sps=(global_step - self.step0) / elapsed,
-                   return_mean=ep[:, 0].mean() if len(ep) else float("nan"),
-                   ep_len_mean=ep[:, 1].mean() if len(ep) else float("nan"),
-                   success_rate=ep[:, 2].mean() if len(ep) else float("nan"),
-                   episodes=len(ep), **metrics_of(record, self.cfg))
+                   sps=(global_step - self.step0) / elapsed, return_mean=mean(0),
+                   ep_len_mean=mean(1), success_rate=mean(2), episodes=len(ep),
+                   **metrics_of(record, self.cfg))
         before, self.step = self.step, global_step
         self.rows.append(row)
         try:
@@ -1370,15 +1351,14 @@ class RunFiles:
         except OSError as e:
             raise RunError(f"cannot write {self.metrics}: {e.strerror}") from None
         self.last_good = self.checkpoint(record["state"], global_step, row["wall_s"])
-        self.iteration += 1
-        if self.iteration % CHECKPOINT_EVERY == 0:
+        if len(self.rows) % CHECKPOINT_EVERY == 0:
             self.save(snapshot_path(self.out, 100))
         for pct in SNAPSHOTS:   # model_25pct.pt, ...: the policy part-way, for Figs. 5-6
-            if before < pct / 100 * self.cfg.total_timesteps <= global_step:
+            if before < pct / 100 * total <= global_step:
                 self.save(snapshot_path(self.out, pct))
-        if not self.quiet and (self.iteration % 2 == 0 or
-                               global_step >= self.cfg.total_timesteps):
-            print(progress_line(row, self.cfg.total_timesteps), flush=True)
+        if self.terminal or not self.quiet and (len(self.rows) % 2 == 0 or global_step >= total):
+            print(("\r" if self.terminal else "") + progress_line(row, total),
+                  end="" if self.terminal and global_step < total else "\n", flush=True)
 
     def checkpoint(self, state, global_step, wall_s):
         """model.pt's content: only tensors, numbers, strings, lists and dicts (weights_only),
@@ -1396,15 +1376,6 @@ class RunFiles:
         torch.save(self.last_good, buffer)   # "no space left", and write_atomic passes that on
         write_atomic(path, lambda f: f.write(buffer.getbuffer()))
 
-    def finish(self):
-        """The last finished iteration saved, with its curves; signals wait meanwhile."""
-        self.stop["saving"] = True
-        if self.last_good is not None:
-            self.save(snapshot_path(self.out, 100))
-        if self.rows:
-            plot_curves(self.rows, os.path.join(self.out, "curves.png"),
-                        f"{self.cfg.scene}, {self.cfg.algo}, seed {self.cfg.seed}")
-
     def how_to_continue(self):
         if self.last_good is None:
             return f"no iteration had finished; nothing was saved in {self.out}"
@@ -1416,21 +1387,27 @@ class RunFiles:
         return self
 
     def __exit__(self, kind, error, traceback):
-        """Leaving run()'s loop: save the last finished iteration, whatever happened."""
-        try:
-            if self.lock is not None:   # else start() refused: nothing of this run to save
-                self.finish()
-        finally:
-            if self.lock is not None:
+        """Leaving run()'s loop, whatever happened: the last finished iteration saved, with its
+        curves (signals wait meanwhile), and the directory unlocked."""
+        self.stop["saving"] = True
+        if self.lock is not None:   # else start() refused: nothing of this run to save
+            try:
+                if self.terminal and self.rows and self.step < self.cfg.total_timesteps:
+                    print(flush=True)   # end the refreshed progress line
+                if self.last_good is not None:
+                    self.save(snapshot_path(self.out, 100))
+                if self.rows:
+                    plot_curves(self.rows, os.path.join(self.out, "curves.png"),
+                                f"{self.cfg.scene}, {self.cfg.algo}, seed {self.cfg.seed}")
+            finally:
                 self.lock.close()   # releases the flock
         if kind is FloatingPointError:   # say what model.pt now holds
             raise FloatingPointError(f"{error} " + (
                 f"model.pt holds the last good iteration, step {self.last_good['global_step']:,}."
                 if self.last_good else "No iteration had finished; no model.pt was written.")
             ) from None
-        elif kind is not None and issubclass(kind, KeyboardInterrupt):   # a second signal
-            raise Interrupted(self.how_to_continue(), self.stop.get("now") or signal.SIGINT) \
-                from None
+        if kind is not None and issubclass(kind, KeyboardInterrupt):   # a second signal
+            raise Interrupted(self.how_to_continue(), self.stop["now"] or signal.SIGINT) from None
         return False
 
 
@@ -1487,15 +1464,15 @@ def cloned(x):
 
 def write_atomic(path, write):
     """Write a file through `write(f)` into a temporary file, then rename it over `path`: a
-    crash or a full disk mid-write leaves the previous complete file. The temporary name holds
-    the process id, so that two runs never write the same one."""
+    crash, a signal or a full disk mid-write leaves the previous complete file and no .tmp.
+    The temporary name holds the process id, so that two runs never write the same one."""
     path = os.path.realpath(path)   # through a symbolic link: the link stays, its file changes
     tmp = f"{path}.{os.getpid()}.tmp"
     try:
         with open(tmp, "wb") as f:
             write(f)
         os.replace(tmp, path)
-    except BaseException as e:   # a full disk, a crash or a signal mid-write: no .tmp stays
+    except BaseException as e:
         with contextlib.suppress(OSError):
             os.remove(tmp)
         if not isinstance(e, OSError):
@@ -1510,13 +1487,15 @@ def snapshot_path(out, pct):
     return os.path.join(out, "model.pt" if pct == 100 else f"model_{pct}pct.pt")
 
 
-CHECKPOINT_KEYS = PARTS + ("global_step", "wall_s", "episodes", "config", "scene", "rng",
-                   "arena_rng", "torch_rng")
+CHECKPOINT_KEYS = dict(config=dict, scene=dict, global_step=int, wall_s=(int, float),
+                       episodes=list, rng=dict, arena_rng=dict, torch_rng=torch.Tensor,
+                       **dict.fromkeys(PARTS, dict))
 
 
-def load_checkpoint(path, device="cpu"):
+def load_checkpoint(path, device="cpu", fit=False):
     """A model.pt as a dict, loaded with weights_only (it may come from someone else) and
-    checked: a missing, foreign or damaged file is one RunError that says which."""
+    checked, its values too: a missing, foreign or damaged file is one RunError that says
+    which. `fit`: every part must fit its settings, as train() builds them (to resume)."""
     if not os.path.isfile(path):
         raise RunError(f"no checkpoint at {path!r} (expected a run's model.pt)")
     try:
@@ -1527,9 +1506,7 @@ def load_checkpoint(path, device="cpu"):
         ["all (it holds a " + type(ckpt).__name__ + ")"]
     if missing:
         raise RunError(f"{path} is not a model.pt of this program: it lacks {', '.join(missing)}")
-    kinds = dict(config=dict, scene=dict, global_step=int, wall_s=(int, float), episodes=list,
-                 rng=dict, arena_rng=dict, torch_rng=torch.Tensor, **dict.fromkeys(PARTS, dict))
-    for key, kind in kinds.items():
+    for key, kind in CHECKPOINT_KEYS.items():
         if not isinstance(ckpt[key], kind) or isinstance(ckpt[key], bool):
             raise RunError(f"{path} is damaged: its {key} is a {type(ckpt[key]).__name__}")
     unknown = set(ckpt["config"]) - {f.name for f in dataclasses.fields(Config)}
@@ -1537,7 +1514,8 @@ def load_checkpoint(path, device="cpu"):
         raise RunError(f"{path} has settings this program does not know: "
                        f"{', '.join(sorted(unknown))}")
     try:   # the device it trained on need not be this machine's: run() takes its own
-        validate(Config(**{**ckpt["config"], "device": "auto"}), scene_from_dict(ckpt["scene"]))
+        cfg = validate(Config(**{**ckpt["config"], "device": "auto"}),
+                       scene_from_dict(ckpt["scene"]))
         if ckpt["global_step"] < 0 or not all(isinstance(e, list) and len(e) == 3 and all(
                 isinstance(x, (int, float)) for x in e) for e in ckpt["episodes"]):
             raise ValueError("its step or its episodes are not what training writes")
@@ -1547,19 +1525,15 @@ def load_checkpoint(path, device="cpu"):
     except (TypeError, ValueError, KeyError, RuntimeError) as e:
         raise RunError(f"{path} holds a layout, settings or states that are not valid "
                        f"({' '.join(first_line(e).split())})") from None
+    if fit:
+        agent, rnd = make_networks(cfg)
+        parts = dict(agent=agent, rnd=rnd, opt=Adam(agent.parameters(), 0.0),
+                     rnd_opt=Adam(rnd.f_hat.parameters(), 0.0), obs_norm=RunningMeanStd(OBS_DIM),
+                     r_e_norm=RewardNormaliser(cfg.num_envs, 0.0),
+                     r_i_norm=RewardNormaliser(cfg.num_envs, 0.0))
+        for name, part in parts.items():
+            load_part(part, ckpt, name, path)
     return ckpt
-
-
-def check_fits(ckpt, path):
-    """Refuse a checkpoint whose parts do not fit its settings, before train() loads them."""
-    cfg = Config(**ckpt["config"])
-    agent, rnd = make_networks(cfg)
-    parts = dict(agent=agent, rnd=rnd, opt=Adam(agent.parameters(), 0.0),
-                 rnd_opt=Adam(rnd.f_hat.parameters(), 0.0), obs_norm=RunningMeanStd(OBS_DIM),
-                 r_e_norm=RewardNormaliser(cfg.num_envs, 0.0),
-                 r_i_norm=RewardNormaliser(cfg.num_envs, 0.0))
-    for name, part in parts.items():
-        load_part(part, ckpt, name, path)
 
 
 def load_part(part, ckpt, name, path):
@@ -1587,8 +1561,7 @@ def resume_dir(cfg, resume):
 
 def scene_from_dict(d):
     """A Scene from dataclasses.asdict(scene): the checkpoint keeps the layout it trained on."""
-    as_tuples = lambda x: tuple(map(as_tuples, x)) if isinstance(x, (list, tuple)) else x
-    return Scene(**{k: as_tuples(v) for k, v in d.items()})
+    return check_scene(Scene(**d))
 
 
 def metrics_line(row):
@@ -1607,18 +1580,16 @@ def read_metrics(path):
     try:
         with open(path) as f:
             header, *lines, _ = f.read().split("\n")
-        names = header.split(",")
-        rows = [dict(zip(names, map(number, line.split(",")), strict=True)) for line in lines]
-        if names != list(METRICS):
+        if header.split(",") != list(METRICS):
             raise ValueError("its header is not the one this program writes")
+        return [dict(zip(METRICS, map(number, line.split(",")), strict=True)) for line in lines]
     except (ValueError, UnicodeDecodeError) as e:
         raise RunError(f"{path} is damaged ({first_line(e)}); move it away, or start the run "
                        "again with --overwrite") from None
-    return rows
 
 
 def read_json(path):
-    """A JSON file as a dict; a damaged one is a RunError that names it."""
+    """A JSON file of settings as a dict; a damaged one is a RunError that names it."""
     try:
         with open(path) as f:
             data = json.load(f)
@@ -1665,21 +1636,24 @@ def deferred_signals(flag):
 
 def progress_line(row, total):
     eta = max(total - row["global_step"], 0) / max(row["sps"], 1e-9)
-    line = f"step {row['global_step']:>10,.0f}/{total:,} | {row['sps']:6,.0f} SPS | "
+    line = f"step {row['global_step']:>10,}/{total:,} | {row['sps']:6,.0f} SPS | "
     if row["episodes"] == 0:
         return line + f"no episode finished yet | ETA {eta:4.0f} s"
-    return line + (f"return {row['return_mean']:6.2f} | ep len {row['ep_len_mean']:6.0f} | "
-                   f"success {row['success_rate']:4.0%} | clipped {row['clip_frac']:4.0%} | "
-                   f"ETA {eta:4.0f} s")
+    return line + (f"last {row['episodes']:3d} episodes: return {row['return_mean']:5.2f}, "
+                   f"length {row['ep_len_mean']:5.0f}, success {row['success_rate']:4.0%} | "
+                   f"clipped {row['clip_frac']:4.0%} | ETA {eta:4.0f} s")
 
 
+# =============================================================================================
 # Evaluation and figures: the deterministic policy, the paper's Figs. 1 and 3-8
 # =============================================================================================
 
 def load_policy(path):
-    """A trained model.pt: (config, scene, actor-critic, RND, observation normaliser)."""
+    """A trained model.pt: (config, scene, actor-critic, RND, observation normaliser). Torch
+    runs on the model's thread count (1 by default), as training did."""
     ckpt = load_checkpoint(path)
     cfg = Config(**ckpt["config"])
+    torch.set_num_threads(cfg.torch_threads)
     (agent, rnd), obs_norm = make_networks(cfg), RunningMeanStd(OBS_DIM)
     for name, part in dict(agent=agent, rnd=rnd, obs_norm=obs_norm).items():
         load_part(part, ckpt, name, path)
@@ -1687,10 +1661,11 @@ def load_policy(path):
 
 
 def evaluate(model_path, episodes=100, render=None, seed=0):
-    """Runs the mean action of a trained policy for `episodes` episodes (one per env copy) with
-    the saved observation normalisation. Returns a dict: success_rate, mean_steps (to the
-    target, over the successful episodes), paths (one (steps, 2) array per episode), success
-    (a boolean per episode) and scene. `render` is a PNG path for a top view of the paths."""
+    """Runs the deterministic policy (the mean action) of a trained model for `episodes`
+    episodes (one per env copy) with its saved observation normalisation. Returns a dict:
+    success_rate, mean_steps (to the target, over the successful episodes), paths (one
+    (steps, 2) array per episode), success (a boolean per episode), scene and seed (the
+    model's). `render` is a PNG path for a top view of the paths."""
     cfg, scene, agent, _, obs_norm = load_policy(model_path)
     arena = AGVArena(scene, episodes, seed=seed)
     obs, _ = arena.reset()
@@ -1700,40 +1675,39 @@ def evaluate(model_path, episodes=100, render=None, seed=0):
         with torch.inference_mode():
             mean = agent.actor(torch.as_tensor(obs_norm.normalise(obs))).numpy()
         obs, _, term, trunc, info = arena.step(mean)
-        final = info["final_obs"]
         for i in np.flatnonzero(running):
-            paths[i].append(final[i, [0, 2]])
+            paths[i].append(info["final_obs"][i, [0, 2]])
         ended = running & (term | trunc)
         success[ended], length[ended] = term[ended], info["episode"]["l"][ended]
         running &= ~ended
-    result = dict(success_rate=float(success.mean()),
-                  mean_steps=float(length[success].mean()) if success.any() else float("nan"),
-                  paths=[np.array(p) for p in paths], success=success, scene=scene)
+    result = dict(success_rate=float(success.mean()), paths=[np.array(p) for p in paths],
+                  mean_steps=float(length[success].mean()) if success.any() else math.nan,
+                  success=success, scene=scene, seed=cfg.seed)
     if render:
-        plot_trajectories(result, render, f"{cfg.scene}, {cfg.algo}: {episodes} episodes, "
-                                          f"success {result['success_rate']:.0%}")
+        plot_trajectories(result, render, f"{cfg.scene}, {cfg.algo}, seed {cfg.seed}: "
+                          f"{episodes} episodes, {result['success_rate']:.0%} reach the target")
     return result
 
 
-def novelty(model_path, grid=40):
+def novelty(model_path, grid=40, target=None):
     """Eq. (3)'s r_i for the AGV at rest at each point of a grid over the arena (heading +z,
-    the first target spot in view), with a checkpoint's RND and normaliser: where it is still
-    curious. Returns (xs, zs, r_i, scene): the grid's x and z, r_i of shape (grid, grid) with
-    NaN inside shelves, and the checkpoint's scene."""
+    `target` in the observation: the first target spot if None), with a checkpoint's RND and
+    normaliser: where it is still curious. Returns (xs, zs, r_i, scene): the grid's x and z,
+    r_i of shape (grid, grid) with NaN inside shelves, and the checkpoint's scene."""
     _, scene, _, rnd, obs_norm = load_policy(model_path)
     h = scene.side / 2 - AGV_RADIUS
     xs = zs = np.linspace(-h, h, grid)
     points = np.array([(x, z) for z in zs for x in xs])
     arena = AGVArena(scene, len(points), seed=0)
     arena.reset()
-    arena.target_positions[:] = scene.targets[0]   # only the observation sees the target here
+    arena.target_positions[:] = scene.targets[0] if target is None else target
     for body, origin, p in zip(arena.bodies, arena.origins, points):
         body.position = tuple(origin + p)
     with torch.inference_mode():
         r_i = rnd.r_i(torch.as_tensor(obs_norm.normalise(arena._observe(np.arange(len(points)))))
                       ).numpy()
-    inside = np.array([min(box_distance(p, s) for s in scene.shelves) < AGV_RADIUS
-                       if scene.shelves else False for p in points])
+    inside = np.array([any(box_distance(p, s) < AGV_RADIUS for s in scene.shelves)
+                       for p in points])
     return xs, zs, np.where(inside, np.nan, r_i).reshape(grid, grid), scene
 
 
@@ -1752,31 +1726,46 @@ def save_figure(fig, path, dpi=110, tight=True):
     pyplot().close(fig)
 
 
-def steps_axis(ax):
-    ax.set(xlabel="steps (decisions)")
-    ax.xaxis.set_major_formatter(lambda x, _: f"{x / 1e3:g}k")
-    ax.grid(alpha=0.3)
+MIN_EPISODES = 20   # curves start once the window holds this many finished episodes
+
+
+def curve_axes(title, legend_rows=1):
+    """The two panels of every learning-curve figure (Figs. 3, 4, 7, 8): return with the 4.8
+    line, and episode length from 0; its legend goes below them, the same in every figure."""
+    fig, (ax_r, ax_l) = pyplot().subplots(1, 2, figsize=(10, 3.9))
+    fig.subplots_adjust(left=0.07, right=0.985, bottom=0.22 + 0.04 * legend_rows, top=0.87,
+                        wspace=0.22)
+    ax_r.axhline(SOLVED_RETURN, color="0.5", ls=":", lw=1,
+                 label=f"return {SOLVED_RETURN}: the paper's 'solved'")
+    for ax, label in ((ax_r, "environment cumulative reward"), (ax_l, "episode length (decisions)")):
+        ax.set(xlabel="steps (decisions)", ylabel=label)
+        ax.xaxis.set_major_formatter(lambda x, _: f"{x / 1e3:g}k")
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"{title}\nmeans over the last {EPISODE_WINDOW} finished episodes, drawn once "
+                 f"{MIN_EPISODES} have finished", fontsize=9.5)
+    return fig, ax_r, ax_l
+
+
+def finish_curves(fig, ax_r, ax_l, path):
+    ax_l.set_ylim(bottom=0)
+    handles, labels = ax_r.get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 3), fontsize=8,
+               frameon=False)
+    save_figure(fig, path, dpi=110, tight=False)   # fixed margins: tight_layout costs a third
+
+
+def curve(rows, key):
+    """A metrics column with NaN where fewer than MIN_EPISODES episodes had finished."""
+    return np.array([r[key] if r["episodes"] >= MIN_EPISODES else np.nan for r in rows])
 
 
 def plot_curves(rows, path, title):
-    """curves.png: environment cumulative reward and episode length against steps, as the
-    paper's Figs. 3, 4, 7 and 8 (means over the last 100 finished episodes)."""
-    fig, (ax_r, ax_l) = pyplot().subplots(1, 2, figsize=(10, 3.6))
-    # margins fixed, not fitted: every run draws this figure, and fitting them (tight_layout)
-    # costs a third of its time
-    fig.subplots_adjust(left=0.07, right=0.985, bottom=0.14, top=0.87, wspace=0.22)
-    steps = np.array([r["global_step"] for r in rows])
-    for ax, key, label in ((ax_r, "return_mean", "environment cumulative reward"),
-                           (ax_l, "ep_len_mean", "episode length (decisions)")):
-        ax.plot(steps, [r[key] for r in rows], color="tab:blue")
-        ax.set(ylabel=label)
-        steps_axis(ax)
-    ax_r.axhline(SOLVED_RETURN, color="0.5", ls=":", lw=1,
-                 label=f"{SOLVED_RETURN}, the paper's 'solved'")
-    ax_r.legend(loc="lower right", fontsize=8)
-    fig.suptitle(f"{title}: means over the last {EPISODE_WINDOW} finished episodes "
-                 f"(fewer before the first {EPISODE_WINDOW})", fontsize=10)
-    save_figure(fig, path, dpi=110, tight=False)
+    """curves.png: return and episode length against steps, as the paper's Figs. 3, 4, 7, 8."""
+    fig, ax_r, ax_l = curve_axes(title)
+    steps = [r["global_step"] for r in rows]
+    ax_r.plot(steps, curve(rows, "return_mean"), color="tab:blue", label="this run")
+    ax_l.plot(steps, curve(rows, "ep_len_mean"), color="tab:blue")
+    finish_curves(fig, ax_r, ax_l, path)
 
 
 def draw_scene(ax, scene, target=None):
@@ -1807,7 +1796,7 @@ def plot_trajectories(result, path, title):
     ax.plot([], [], color="tab:green", label="reached the target")
     ax.plot([], [], color="tab:purple", label="truncated at MaxStep")
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2, fontsize=7)
-    ax.set_title(title, fontsize=9)
+    ax.set_title(title + "\ndeterministic policy (the mean action)", fontsize=9)
     save_figure(fig, path, dpi=110)
 
 
@@ -1838,61 +1827,75 @@ def record_episodes(model_path, episodes=1, seed=0):
             obs, reward, term, trunc, info = arena.step(mean)   # obs: the next step's, or the
             frames.append(view(info["final_obs"], frames[-1]["ret"] + float(reward[0]),  # next
                                bool(term[0] or trunc[0]), frames[-1]["heading"]))     # episode's
+            frames[-1]["reached"] = bool(term[0])
         recorded.append(frames)
     return cfg, scene, recorded
 
 
-GIF_SECONDS = 25.0   # the longest a whole episode.gif plays: about 2.5 MB at 15 frames/s
+GIF_SECONDS = 20.0   # the longest a whole episode.gif plays: under 3 MB at 600 px, 12 frames/s
 
 
-def animate(model_path, path, episodes=1, seed=0, seconds=10.0, fps=15):
-    """episode.gif: the trained AGV driving, its fading trail, the episode's target and its 17
-    rays coloured by what they hit (solid: the 360-degree sensor; dashed: the forward one),
-    with the step, the return so far and r_i. Every `stride`-th step is drawn, so that an
-    episode plays in at most `seconds`, and all of them in at most GIF_SECONDS (which keeps the
-    file under about 3 MB). Returns the number of frames."""
+def animate(model_path, path, episodes=1, seed=0, seconds=10.0, fps=12):
+    """episode.gif: the deterministic policy driving, its fading trail, the episode's target
+    and its 17 rays coloured by what they hit (solid: the 360-degree sensor; dashed: the
+    forward one), the step, the return so far, r_i on a log scale, and at each episode's end
+    a banner of how it ended (held for a second). Every `stride`-th step is drawn, so that an
+    episode plays in at most `seconds` and all in at most GIF_SECONDS. Returns the number of
+    frames and each episode's outcome."""
     from matplotlib.animation import PillowWriter
     from matplotlib.collections import LineCollection
     from matplotlib.patches import Circle
     cfg, scene, recorded = record_episodes(model_path, episodes, seed)
     seconds, frames = min(seconds, GIF_SECONDS / episodes), []
-    for k, ep in enumerate(recorded):   # the last step of each episode is always shown
+    for k, ep in enumerate(recorded):   # the last step of each episode is shown for a second
         stride = max(1, math.ceil(len(ep) / (seconds * fps)))
         frames += [(k, t) for t in sorted(set(range(0, len(ep), stride)) | {len(ep) - 1})]
-    fig, ax = pyplot().subplots(figsize=(4.6, 5.0), dpi=80)
+        frames += [(k, len(ep) - 1)] * fps
+    fig = pyplot().figure(figsize=(7.5, 8.4), dpi=80)   # 600 x 672 pixels
+    ax = fig.add_axes((0.1, 0.2, 0.85, 0.68))
     draw_scene(ax, scene)
     colours = {0: "0.35", 1: "red", 2: "0.8"}   # hit: wall or shelf, target, nothing in range
-    rays = [ax.add_collection(LineCollection([], lw=0.8, linestyles=style, zorder=3))
+    rays = [ax.add_collection(LineCollection([], lw=1.0, linestyles=style, zorder=3))
             for style in ("solid", "dashed")]
-    trail = ax.add_collection(LineCollection([], lw=2.0, color="navy", zorder=4))
-    agv_patch = ax.add_patch(Circle((0, 0), AGV_RADIUS, color="navy", zorder=5, label="AGV"))
+    trail = ax.add_collection(LineCollection([], lw=2.2, color="navy", zorder=4))
+    agv = ax.add_patch(Circle((0, 0), AGV_RADIUS, color="navy", zorder=5, label="AGV"))
     goal = ax.add_patch(Circle((0, 0), TARGET_RADIUS, color="red", zorder=2))
-    caption = fig.text(0.5, 0.985, "", ha="center", va="top", fontsize=8, family="monospace")
-    ax.plot([], [], color="0.35", label="ray hits a wall")
-    ax.plot([], [], color="red", label="ray hits the target")
-    ax.plot([], [], color="0.8", label="ray hits nothing")
-    ax.plot([], [], color="0.35", ls="--", label="forward sensor (dashed)")
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=3, fontsize=6)
+    caption = fig.text(0.5, 0.985, "", ha="center", va="top", fontsize=12, family="monospace")
+    banner = ax.text(0.5, 0.5, "", transform=ax.transAxes, ha="center", va="center", zorder=9,
+                     fontsize=16, bbox=dict(fc="white", ec="0.3", alpha=0.9))
+    for colour, label, style in (("0.35", "ray hits a wall", "-"), ("red", "ray hits the target",
+                                 "-"), ("0.8", "ray hits nothing", "-"),
+                                 ("0.35", "forward sensor", "--")):
+        ax.plot([], [], color=colour, ls=style, label=label)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.09), ncol=3, fontsize=10)
+    r_i_all = [f["r_i"] for ep in recorded for f in ep if f["r_i"] is not None]
+    if r_i_all:   # r_i now, on a log scale from a tenth of its smallest to its largest
+        gauge = fig.add_axes((0.25, 0.905, 0.6, 0.025))
+        gauge.set(xscale="log", xlim=(min(r_i_all) / 10, max(r_i_all) * 1.5), yticks=[])
+        gauge.tick_params(labelsize=9)
+        fig.text(0.23, 0.917, "r_i (Eq. 3)", ha="right", va="center", fontsize=10)
+        bar = gauge.barh([0], [min(r_i_all)], left=min(r_i_all) / 10, color="darkorange")[0]
 
     def draw(frame):
         k, t = frame
-        ep = recorded[k]
-        now = ep[t]
+        now = recorded[k][t]
         angles = now["heading"] + RAY_OFFSETS
         ends = now["pos"] + now["dist"][:, None] * np.stack([np.cos(angles), np.sin(angles)], 1)
         for i, sensor in enumerate((slice(0, 10), slice(10, NUM_RAYS))):
             rays[i].set_segments([(now["pos"], e) for e in ends[sensor]])
             rays[i].set_color([colours[h] for h in now["hit"][sensor]])
-        past = np.array([f["pos"] for f in ep[max(0, t - 60):t + 1]])
+        past = np.array([f["pos"] for f in recorded[k][max(0, t - 60):t + 1]])
         past = np.concatenate([past[:1], past])   # two points at least: a segment at step 0
         trail.set_segments(list(zip(past[:-1], past[1:])))   # the last 60 steps, older fainter
         trail.set_alpha(np.linspace(0.05, 0.9, len(past) - 1))
-        agv_patch.center, goal.center = now["pos"], now["target"]
-        caption.set_text(f"{cfg.scene}, {cfg.algo}: episode {k + 1}/{len(recorded)}, "
-                         f"step {t:4d}\nreturn so far {now['ret']:6.3f}" + (
-                             f", r_i {now['r_i']:8.2f}" if now["r_i"] is not None else ""))
+        agv.center, goal.center = now["pos"], now["target"]
+        caption.set_text(f"{cfg.scene}, {cfg.algo}, seed {cfg.seed}, deterministic\nepisode "
+                         f"{k + 1}/{len(recorded)}, step {t:4d}, return so far {now['ret']:6.3f}")
+        banner.set_text("" if not now["done"] else f"target reached at step {t}"
+                        if now["reached"] else f"MaxStep: cut off at step {t}")
+        if r_i_all:
+            bar.set_width(now["r_i"] - min(r_i_all) / 10)
 
-    fig.tight_layout(rect=(0, 0, 1, 0.93))
     writer, tmp = PillowWriter(fps=fps), f"{path}.{os.getpid()}.tmp.gif"   # renamed when done
     try:
         with writer.saving(fig, tmp, dpi=fig.dpi):   # one draw per frame (FuncAnimation: 3)
@@ -1904,7 +1907,7 @@ def animate(model_path, path, episodes=1, seed=0, seconds=10.0, fps=15):
         with contextlib.suppress(OSError):
             os.remove(tmp)
         pyplot().close(fig)
-    return len(frames)
+    return len(frames), [ep[-1]["reached"] for ep in recorded]
 
 
 def plot_scenes(out_dir="figures", seed=0):
@@ -1918,14 +1921,13 @@ def plot_scenes(out_dir="figures", seed=0):
         draw_scene(ax, scene, arena.target_positions[0])
         rays = obs[0, 8:].reshape(NUM_RAYS, RAY_FEATURES)
         for k, angle in enumerate(arena.headings[0] + RAY_OFFSETS):
-            hit = int(np.argmax(rays[k, :3]))
-            length = rays[k, 3] * scene.ray_length
-            end = np.array(scene.start) + length * np.array([np.cos(angle), np.sin(angle)])
-            ax.plot(*zip(scene.start, end), lw=0.9, color=["0.45", "red", "tab:cyan"][hit],
-                    ls="-" if k < 10 else "--")
-        ax.plot([], [], color="0.45", label="ray hits wall/shelf")
-        ax.plot([], [], color="tab:cyan", label="ray hits nothing")
-        ax.plot([], [], color="red", label="ray hits target")
+            end = np.array(scene.start) + rays[k, 3] * scene.ray_length * np.array(
+                [np.cos(angle), np.sin(angle)])
+            ax.plot(*zip(scene.start, end), lw=0.9, ls="-" if k < 10 else "--",
+                    color=["0.45", "red", "tab:cyan"][int(np.argmax(rays[k, :3]))])
+        for colour, label in (("0.45", "ray hits wall/shelf"), ("tab:cyan", "ray hits nothing"),
+                              ("red", "ray hits target")):
+            ax.plot([], [], color=colour, label=label)
         ax.set_title(f"{scene.name}: {scene.side:g} x {scene.side:g} m, MaxStep {scene.max_steps}"
                      f"\nsolid: 360-degree sensor, dashed: 120-degree forward sensor", fontsize=9)
         ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=3, fontsize=7)
@@ -1935,55 +1937,59 @@ def plot_scenes(out_dir="figures", seed=0):
 
 
 def plot_novelty_maps(out, path):
-    """Eq. (3)'s r_i over the arena after 25, 50, 75 and 100 % of a run's training."""
-    fig, axes = pyplot().subplots(1, 4, figsize=(15, 3.9))
-    for ax, pct in zip(axes, SNAPSHOTS + (100,)):
-        xs, zs, r_i, scene = novelty(snapshot_path(out, pct))
-        im = ax.imshow(r_i, origin="lower", extent=(xs[0], xs[-1], zs[0], zs[-1]), cmap="magma")
-        draw_scene(ax, scene)
-        for patch in ax.patches[:4]:
-            patch.set_alpha(0.3)
-        ax.set_title(f"r_i after {pct} % of training", fontsize=9)
-        fig.colorbar(im, ax=ax, fraction=0.046)
-    fig.suptitle(f"RND novelty r_i (Eq. 3) of the AGV at rest at each point, target at "
-                 f"{scene.targets[0]}; {os.path.basename(out)}", fontsize=10)
-    save_figure(fig, path, dpi=90)
+    """Eq. (3)'s r_i over the arena after 25, 50, 75 and 100 % of a run's training, a row per
+    target spot in the observation, all panels on one log colour scale (so that fading shows)."""
+    from matplotlib.colors import LogNorm
+    scene = load_policy(snapshot_path(out, 100))[1]
+    maps = [[novelty(snapshot_path(out, pct), target=t) for pct in SNAPSHOTS + (100,)]
+            for t in scene.targets]
+    values = np.concatenate([m[2][np.isfinite(m[2])] for row in maps for m in row])
+    norm = LogNorm(vmin=max(values.min(), 1e-3), vmax=values.max())
+    fig, axes = pyplot().subplots(len(maps), 4, figsize=(15, 3.7 * len(maps) + 0.5),
+                                  squeeze=False)
+    for row, target, panels in zip(axes, scene.targets, maps):
+        for ax, pct, (xs, zs, r_i, _) in zip(row, SNAPSHOTS + (100,), panels):
+            im = ax.imshow(r_i, origin="lower", extent=(xs[0], xs[-1], zs[0], zs[-1]),
+                           cmap="magma", norm=norm)
+            draw_scene(ax, scene, target)
+            for patch in ax.patches[:4]:
+                patch.set_alpha(0.3)
+            ax.set_title(f"after {pct} % of training, target {target}", fontsize=9)
+    fig.colorbar(im, ax=axes, fraction=0.02, label="r_i (log scale, shared by all panels)")
+    fig.suptitle(f"RND novelty r_i (Eq. 3) of the AGV at rest at each point, with a target in "
+                 f"its observation; {os.path.basename(out)}", fontsize=10)
+    save_figure(fig, path, dpi=90, tight=False)
 
 
 def plot_study_curves(metrics, path, title):
-    """Mean (line) and min-max over seeds (band) of return and episode length, per algorithm."""
-    fig, (ax_r, ax_l) = pyplot().subplots(1, 2, figsize=(10, 3.8))
+    """Mean (line) and min-max over seeds (band) of return and episode length, per algorithm,
+    from where every seed's window holds MIN_EPISODES episodes."""
+    fig, ax_r, ax_l = curve_axes(title, legend_rows=2)
     for algo, runs in metrics.items():
         n = min(len(rows) for rows in runs)
         steps = np.array([r["global_step"] for r in runs[0][:n]])
         for ax, key in ((ax_r, "return_mean"), (ax_l, "ep_len_mean")):
-            y = np.array([[r[key] for r in rows[:n]] for rows in runs])
-            ok = ~np.isnan(y).any(0)   # once every seed has finished an episode
+            y = np.array([curve(rows[:n], key) for rows in runs])
+            ok = ~np.isnan(y).any(0)
             ax.plot(steps[ok], y[:, ok].mean(0), color=COLOURS[algo],
-                    label=f"{algo} (mean of {len(runs)})")
+                    label=f"{algo}, mean of {len(runs)} seeds")
             ax.fill_between(steps[ok], y[:, ok].min(0), y[:, ok].max(0), color=COLOURS[algo],
-                            alpha=0.2, lw=0, label="min-max over seeds")
-    ax_r.axhline(SOLVED_RETURN, color="0.5", ls=":", lw=1)
-    ax_r.set(ylabel="environment cumulative reward")
-    ax_l.set(ylabel="episode length (decisions)")
-    steps_axis(ax_r)
-    steps_axis(ax_l)
-    ax_l.legend(fontsize=8)
-    fig.suptitle(f"{title}; means over each run's last {EPISODE_WINDOW} episodes", fontsize=10)
-    save_figure(fig, path, dpi=110)
+                            alpha=0.2, lw=0, label=f"{algo}, min-max over seeds")
+    finish_curves(fig, ax_r, ax_l, path)
 
 
 def plot_training_trajectories(outs, path, episodes=6):
-    """The paper's Figs. 5-6: deterministic paths after 25, 50, 75 and 100 % of training."""
+    """The paper's Figs. 5-6: deterministic paths after 25, 50, 75 and 100 % of training, a
+    row per (algorithm, run directory) of `outs`."""
     fig, axes = pyplot().subplots(len(outs), 4, figsize=(14, 3.8 * len(outs)), squeeze=False)
-    for row, (algo, out) in zip(axes, outs.items()):
+    for row, (algo, out) in zip(axes, outs):
         for ax, pct in zip(row, SNAPSHOTS + (100,)):
             result = evaluate(snapshot_path(out, pct), episodes)
             draw_paths(ax, result)
-            ax.set_title(f"{algo}, {pct} % of training: {result['success_rate']:.0%} reach",
-                         fontsize=9)
-    fig.suptitle("deterministic policy; green: reached the target, purple: truncated",
-                 fontsize=10)
+            ax.set_title(f"{algo}, seed {result['seed']}, {pct} % of training: "
+                         f"{result['success'].sum()} of {episodes} reach", fontsize=9)
+    fig.suptitle("deterministic policy (the mean action); green: reached the target, purple: "
+                 "truncated at MaxStep", fontsize=10)
     save_figure(fig, path, dpi=90)
 
 
@@ -2001,6 +2007,7 @@ PAPER_STEPS = {"simple_static": {"rnd_ppo": 0.18e6, "ppo": 0.39e6},
                "complex_dynamic": {"rnd_ppo": 0.24e6, "ppo": None}}
 STUDY_STEPS = 1_000_000   # the paper's budget per run
 STUDY_SEEDS = 5           # the README's study: seeds 1-5
+FELL_BELOW = 4.5          # a run that reached SOLVED_RETURN and ended below this fell back
 
 
 def study_tag(cfg):
@@ -2042,21 +2049,22 @@ def run_status(cfg):
     if not same or not os.path.exists(model):
         return "new"
     rows, step = read_metrics(os.path.join(out, "metrics.csv")), load_checkpoint(model)["global_step"]
-    at_end = step >= cfg.total_timesteps and rows and rows[-1]["global_step"] == step
-    return "done" if at_end else "partial"
+    return "done" if step >= cfg.total_timesteps and rows and rows[-1]["global_step"] == step \
+        else "partial"
 
 
 def evaluation(out, episodes=100):
     """The deterministic policy's success rate over `episodes`, kept in eval.json beside
     model.pt with the step of the model it rates (evaluated again when model.pt moves on)."""
-    path, step = os.path.join(out, "eval.json"), load_checkpoint(snapshot_path(out, 100))["global_step"]
+    path, model = os.path.join(out, "eval.json"), snapshot_path(out, 100)
+    step = load_checkpoint(model)["global_step"]
     try:
         saved = read_json(path)
     except (OSError, RunError):   # none yet, or damaged: it is only a cache
         saved = {}
     if saved.get("global_step") != step or saved.get("episodes") != episodes:
-        saved = dict(success_rate=evaluate(snapshot_path(out, 100), episodes)["success_rate"],
-                     global_step=step, episodes=episodes)
+        saved = dict(success_rate=evaluate(model, episodes)["success_rate"], global_step=step,
+                     episodes=episodes)
         write_atomic(path, lambda f: f.write(json.dumps(saved).encode()))
     return saved["success_rate"]
 
@@ -2099,10 +2107,11 @@ def run_all(cfgs, jobs):
     with a line as each run ends. Raises RunError, or Interrupted, naming the runs that did
     not finish, if any did not."""
     context = multiprocessing.get_context("spawn")   # fresh processes: no torch state shared
-    stop, begin, unfinished = context.Event(), time.perf_counter(), {}
+    stop, begin, unfinished = context.Event(), time.perf_counter(), []
+
     def on_signal(signum, frame):   # SIGTERM or SIGHUP to the study: as Ctrl-C to it
         raise Interrupted("", signum)
-    previous = {s: signal.signal(s, on_signal) for s in STOP_SIGNALS[1:]}   # SIGTERM, SIGHUP
+    previous = {s: signal.signal(s, on_signal) for s in STOP_SIGNALS[1:]}
     try:
         with ProcessPoolExecutor(jobs, context, initializer=study_worker,
                                  initargs=(stop, os.getpid())) as pool:
@@ -2111,26 +2120,25 @@ def run_all(cfgs, jobs):
                 for k, future in enumerate(as_completed(futures), 1):
                     cfg, (status, solved, wall) = futures[future], future.result()
                     if status != "done":
-                        unfinished[run_dir(cfg)] = status
+                        unfinished.append(run_dir(cfg))
                         continue
                     eta = (time.perf_counter() - begin) / k * (len(cfgs) - k)
                     got = f"reached {SOLVED_RETURN} at step {solved[0]:,}" if solved else \
                         f"did not reach {SOLVED_RETURN}"
-                    print(f"[{k}/{len(cfgs)}] {cfg.scene} {cfg.algo} seed {cfg.seed}: {got}, "
-                          f"{wall:.0f} s | ETA {eta / 60:.1f} min", flush=True)
+                    print(f"[{k}/{len(cfgs)} done] {cfg.scene} {cfg.algo} seed {cfg.seed}: {got},"
+                          f" {wall:.0f} s | ETA {eta / 60:.1f} min", flush=True)
             except KeyboardInterrupt as e:
                 stop.set()
-                signum = getattr(e, "signum", signal.SIGINT)
-                if signum != signal.SIGINT:   # Ctrl-C reaches the workers; SIGTERM does not
-                    for process in list(pool._processes.values()):
+                if getattr(e, "signum", signal.SIGINT) != signal.SIGINT:   # Ctrl-C reaches
+                    for process in list(pool._processes.values()):   # the workers; SIGTERM not
                         process.terminate()
                 raise Interrupted("finished runs are kept, and the same command resumes the "
-                                  "others", signum) from None
+                                  "others", getattr(e, "signum", signal.SIGINT)) from None
             except BrokenProcessPool:
-                stopped = [run_dir(c) for f, c in futures.items() if not f.done() or
-                           f.exception() is not None]
+                unfinished = [run_dir(c) for f, c in futures.items() if not f.done() or
+                              f.exception() is not None]
                 raise RunError(f"a worker of the study died (killed from outside?); not "
-                               f"finished: {', '.join(stopped)}; the same command resumes "
+                               f"finished: {', '.join(unfinished)}; the same command resumes "
                                "them") from None
     finally:
         for s, h in previous.items():
@@ -2156,8 +2164,8 @@ def random_success(scene, episodes=100, seed=0):
 def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
     """--compare: trains PPO and RND-PPO on seeds 1..seeds of each scene (reusing finished
     runs, resuming partial ones), draws figures/<scene>_curves.png and, for every scene but the
-    simple ones (the complex ones, the maze, a user's), the trajectory and novelty figures, and
-    returns the rows of the results table."""
+    simple ones, the trajectory figure (of a seed that reached 4.8 and of one that did not)
+    and the novelty maps, and returns the rows of the results table."""
     runs = {scene: study_runs(cfg, scene, seeds) for scene in scenes}
     every = [c for r in runs.values() for cs in r.values() for c in cs]
     todo = [c for c in every if run_status(c) != "done"]
@@ -2167,19 +2175,22 @@ def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
     os.makedirs(fig_dir, exist_ok=True)
     table = []
     for scene, by_algo in runs.items():
-        name, random = scene + figure_tag(cfg, seeds), random_success(scene)
+        name = scene + figure_tag(cfg, seeds)
         metrics = {algo: [read_metrics(os.path.join(run_dir(c), "metrics.csv")) for c in cs]
                    for algo, cs in by_algo.items()}
         plot_study_curves(metrics, os.path.join(fig_dir, f"{name}_curves.png"),
                           f"{name}: {seeds} seeds, {cfg.total_timesteps:,} steps each")
         if not scene.startswith("simple"):   # the scenes where the way is long
-            plot_training_trajectories({a: run_dir(cs[0]) for a, cs in by_algo.items()},
-                                       os.path.join(fig_dir, f"{name}_trajectories.png"))
+            shown = []
+            for algo, cs in by_algo.items():
+                kinds = {bool(solved_at(m)): run_dir(c) for c, m in zip(cs[::-1], metrics[algo][::-1])}
+                shown += [(algo, kinds[k]) for k in (True, False) if k in kinds]
+            plot_training_trajectories(shown, os.path.join(fig_dir, f"{name}_trajectories.png"))
             plot_novelty_maps(run_dir(by_algo["rnd_ppo"][0]),
                               os.path.join(fig_dir, f"{name}_novelty.png"))
         for algo, ms in metrics.items():
             table.append(dict(scene=scene, algo=algo, solved=[solved_at(m) for m in ms],
-                              seeds=seeds, budget=cfg.total_timesteps, random=random,
+                              seeds=seeds, budget=cfg.total_timesteps, random=random_success(scene),
                               paper=PAPER_STEPS.get(scene, {}).get(algo),
                               final_return=mean_of([m[-1]["return_mean"] for m in ms]),
                               final_len=mean_of([m[-1]["ep_len_mean"] for m in ms]),
@@ -2192,34 +2203,49 @@ def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
     return table
 
 
-FELL_BELOW = 4.5   # a run that reached SOLVED_RETURN and ended below this fell back for good
-
-
 def mean_of(values):
     """The mean of the values that exist (a run with no finished episode has none), or NaN."""
     values = [v for v in values if not math.isnan(v)]
     return float(np.mean(values)) if values else math.nan
 
 
+def wilson(k, n, z=1.96):
+    """The 95 % Wilson score interval of a success rate k/n: (low, high)."""
+    p, d = k / n, 1 + z ** 2 / n
+    centre, half = (p + z ** 2 / (2 * n)) / d, z * math.sqrt(p * (1 - p) / n + z ** 2 / (4 * n ** 2)) / d
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def bootstrap_median(values, draws=4000, seed=0):
+    """The median and a 95 % percentile-bootstrap interval of it, resampling the seeds (inf
+    for a seed that never got there): (median, low, high)."""
+    values = np.asarray(values, dtype=float)
+    medians = np.median(np.random.default_rng(seed).choice(values, (draws, len(values))), 1)
+    return (float(np.median(values)),   # inverted_cdf: an order statistic, even among infs
+            *map(float, np.percentile(medians, [2.5, 97.5], method="inverted_cdf")))
+
+
 def results_markdown(table):
     """The README's results table from compare()'s rows. The median counts every seed, one
-    that never got there as later than any (so it is "-" once half the seeds failed)."""
-    lines = [f"| scene | algo | seeds that reached {SOLVED_RETURN} | steps to it: median of all "
-             "seeds (range of those that got there) | paper (one run) | fell back below "
-             f"{FELL_BELOW} for good | final return | final episode length | deterministic "
-             "success (100 episodes) | random policy success |", "| --- " * 10 + "|"]
+    that never got there as later than any (so it is "-" once half the seeds failed); the
+    intervals say what so few seeds can tell apart."""
+    lines = [f"| scene | algo | seeds that reached {SOLVED_RETURN} (95 % interval of the rate) | "
+             "steps to it: median of all seeds (95 % bootstrap interval) | paper (one run) | "
+             f"fell back below {FELL_BELOW} | final return | final episode length | "
+             "deterministic success (100 episodes) | random policy success |", "| --- " * 10 + "|"]
     for r in table:
+        mega = lambda x: f"{x / 1e6:.2f}M" if math.isfinite(x) else f">{r['budget'] / 1e6:g}M"
         got = [x[0] for x in r["solved"] if x]
-        median = np.median(got + [math.inf] * (r["seeds"] - len(got)))
-        steps = (f"{median / 1e6:.2f}M" if math.isfinite(median) else "-") + (
-            f" ({min(got) / 1e6:.2f}-{max(got) / 1e6:.2f}M)" if got else
-            f" (none within {r['budget'] / 1e6:g}M)")
+        low, high = wilson(len(got), r["seeds"])
+        median, m_low, m_high = bootstrap_median(got + [math.inf] * (r["seeds"] - len(got)))
+        steps = f"{mega(median)} ({mega(m_low)} to {mega(m_high)})" if got else \
+            f"- (none within {r['budget'] / 1e6:g}M)"
         paper = f"{r['paper'] / 1e6:.2f}M" if r.get("paper") else \
             "not within 1M" if r["scene"] in PAPER_STEPS else "not in the paper"
         final = ["-" if math.isnan(r[k]) else f"{r[k]:.{d}f}" for k, d in (("final_return", 2),
                                                                            ("final_len", 0))]
-        lines.append(f"| {r['scene']} | {r['algo']} | {len(got)}/{r['seeds']} | {steps} | "
-                     f"{paper} | {r['fell']} | {final[0]} | {final[1]} | "
+        lines.append(f"| {r['scene']} | {r['algo']} | {len(got)}/{r['seeds']} ({low:.0%}-"
+                     f"{high:.0%}) | {steps} | {paper} | {r['fell']} | {final[0]} | {final[1]} | "
                      f"{r['success']:.0%} | {r['random']:.0%} |")
     return "\n".join(lines) + "\n"
 
@@ -2577,13 +2603,17 @@ def main(argv=None):
                 raise RunError(f"cannot write a figure in {folder}: the folder is read-only")
             if args.gif:
                 gif = os.path.join(folder, "episode.gif")
-                print(f"wrote {gif} ({animate(args.eval, gif, episodes)} frames)")
+                frames, reached = animate(args.eval, gif, episodes)
+                print(f"{args.eval}, the deterministic policy (the mean action): reached the "
+                      f"target in {sum(reached)} of {episodes} episodes; wrote {gif} ({frames} "
+                      "frames)")
                 return 0
             render = os.path.join(folder, "trajectories.png") if args.render else None
             result = evaluate(args.eval, episodes, render)
-            print(f"{args.eval}: success rate {result['success_rate']:.0%} over {episodes}"
-                  " episodes, " + (f"mean steps to the target {result['mean_steps']:.1f}"
-                                   if result["success"].any() else "none reached the target"))
+            print(f"{args.eval}, the deterministic policy (the mean action): success rate "
+                  f"{result['success_rate']:.0%} over {episodes} episodes, " + (
+                      f"mean steps to the target {result['mean_steps']:.1f}"
+                      if result["success"].any() else "none reached the target"))
             if render:
                 print("wrote", render)
         else:

@@ -874,7 +874,7 @@ def test_each_algorithm_gets_its_own_std_cap_unless_one_is_given():
         for given, log_cap in ((0.0, math.inf), (2.0, math.log(2.0))):
             agent, _ = agv.make_networks(agv.Config(algo=algo, std_max=given))
             assert agent.log_std_max == log_cap
-    with pytest.raises(ValueError, match="std_max must be >= 0"):
+    with pytest.raises(ValueError, match="std_max must be at least 0"):
         agv.validate(agv.Config(std_max=-0.5))
 
 
@@ -1038,9 +1038,9 @@ def test_a_crash_between_checkpoints_loses_no_row_on_resume(tmp_path, monkeypatc
     monkeypatch.setattr(agv, "CHECKPOINT_EVERY", 3)
     real_log, real_exit = agv.RunFiles.log, agv.RunFiles.__exit__
 
-    def log_then_die(self, step, *args):   # like kill -9 after iteration 5: nothing saved
-        real_log(self, step, *args)
-        if self.iteration == 5:
+    def log_then_die(self, record):   # like kill -9 after iteration 5: nothing saved
+        real_log(self, record)
+        if len(self.rows) == 5:
             raise RuntimeError("killed")
     monkeypatch.setattr(agv.RunFiles, "log", log_then_die)
     monkeypatch.setattr(agv.RunFiles, "__exit__", lambda self, *exc: False)
@@ -1092,9 +1092,9 @@ def test_ctrl_c_saves_everything_and_exits_130_saying_how_to_continue(tmp_path):
     (["--gamma-i", "-0.1"], "gamma_i must lie in [0, 1]"),
     (["--device", "tpu"], "valid: auto, cpu, cuda"),
     (["--rnd-input", "rays"], "valid: all, position"),
-    (["--value-heads", "3"], "value_heads must be 1 or 2"),
-    (["--seed", "-1"], "seed must lie in 0..2^63-1"),
-    (["--seed", str(2 ** 64)], "seed must lie in 0..2^63-1"),
+    (["--value-heads", "3"], "unknown value_heads 3; valid: 1, 2"),
+    (["--seed", "-1"], "seed must lie in [0, 2^63-1]"),
+    (["--seed", str(2 ** 64)], "seed must lie in [0, 2^63-1]"),
     (["--beta", "inf"], "beta must be a finite number"),
     (["--std-max", "1e-400"], "too small for a float"),
     (["--adv-norm", "--batch-size", "1"], "batch_size must be at least 2"),
@@ -1137,12 +1137,14 @@ def test_episode_gif_has_a_frame_per_stride_of_each_episode(finished_run, tmp_pa
     assert all(f["done"] == (t == len(ep) - 1) for ep in recorded for t, f in enumerate(ep))
     gif = tmp_path / "g" / "episode.gif"
     seconds, fps = 1.0, 5                                 # at most 5 frames an episode
-    frames = agv.animate(str(model), str(gif), episodes=2, seconds=seconds, fps=fps)
+    frames, reached = agv.animate(str(model), str(gif), episodes=2, seconds=seconds, fps=fps)
     expected = 0
-    for n in lengths:
+    for n in lengths:   # and the last, with its banner, held for a second
         stride = math.ceil(n / (seconds * fps))
-        expected += len(set(range(0, n, stride)) | {n - 1})
-    assert frames == expected == Image.open(gif).n_frames > 1
+        expected += len(set(range(0, n, stride)) | {n - 1}) + fps
+    assert frames == expected and Image.open(gif).n_frames > 1
+    assert reached == [ep[-1]["reached"] for ep in recorded]
+    assert Image.open(gif).size[0] >= 600
     assert gif.stat().st_size < 3e6
     assert all(f["r_i"] is not None and f["r_i"] >= 0 for ep in recorded for f in ep)
 
@@ -1438,14 +1440,28 @@ def test_run_status_tells_done_partial_and_new(tmp_path, monkeypatch):
     assert agv.run_status(dataclasses.replace(cfg, beta=0.3)) == "new"
 
 
+def test_intervals_are_wilson_s_and_a_bootstrap_of_the_median():
+    # Wilson's 95 % score interval (Newcombe 1998, Table I: 0/10 -> 0-0.2775, 1/10 ->
+    # 0.0179-0.4042, 8/10 -> 0.4902-0.9433)
+    for k, n, low, high in ((0, 10, 0.0, 0.2775), (1, 10, 0.0179, 0.4042), (8, 10, 0.4902, 0.9433)):
+        np.testing.assert_allclose(agv.wilson(k, n), (low, high), atol=1e-4)
+    median, low, high = agv.bootstrap_median([1.0, 2.0, 3.0, 4.0, 5.0])
+    assert median == 3.0 and 1.0 <= low < 3.0 < high <= 5.0
+    assert agv.bootstrap_median([7.0] * 5) == (7.0, 7.0, 7.0)   # no spread, no interval
+    assert agv.bootstrap_median([1.0, math.inf, math.inf])[0] == math.inf
+
+
 def test_results_table_counts_failed_seeds_in_the_median_and_runs_that_fell_back():
     row = dict(scene="s", algo="rnd_ppo", seeds=5, budget=1e6, paper=None, fell=1,
                final_return=4.0, final_len=100, success=0.8, random=0.1,
                solved=[(0.2e6, 1), (0.4e6, 1), None, (0.3e6, 1), None])
     line = agv.results_markdown([row]).splitlines()[2]
-    assert "| 3/5 | 0.40M (0.20-0.40M) |" in line and "| 1 |" in line   # median of 0.2, 0.3,
-    row["solved"] = [(0.2e6, 1), None, None, (0.3e6, 1), None]          # 0.4, inf, inf
-    assert "| 2/5 | - (0.20-0.30M) |" in agv.results_markdown([row])
+    # median of 0.2, 0.3, 0.4, inf, inf; resampled seeds put it anywhere from 0.2 to inf
+    assert "| 3/5 (23%-88%) | 0.40M (0.20M to >1M) |" in line and "| 1 |" in line
+    row["solved"] = [(0.2e6, 1), None, None, (0.3e6, 1), None]
+    assert "| 2/5 (12%-77%) | >1M (0.20M to >1M) |" in agv.results_markdown([row])
+    row["solved"] = [None] * 5
+    assert "| 0/5 (0%-43%) | - (none within 1M) |" in agv.results_markdown([row])
     # the paper column: its one run's step, "not within 1M" where its run never got there,
     # "not in the paper" for our own scene
     for scene, paper, says in (("complex_static", 0.2e6, "| 0.20M |"),
