@@ -113,6 +113,9 @@ class Config:
     adv_norm: bool = _setting(False, "normalise each minibatch's advantages", RESEARCH)
     lr_decay: bool = _setting(False, "decay the step size linearly to 0", RESEARCH)
     rnd_input: str = _setting("all", "what f and f_hat see: all, or position", RESEARCH)
+    rnd_target_scale: float = _setting(1.0, "weight of the target's x, z in what f and f_hat "
+                                       "see: above 1, novel means new with this target",
+                                       RESEARCH)
 
     def __post_init__(self):
         for name, own in ALGO_DEFAULTS.items():
@@ -289,8 +292,9 @@ class AGVArena:
     MaxStep decisions truncate it. A finished copy restarts at once (same-step auto-reset): the
     returned obs is the first of its new episode, info["final_obs"] holds the obs it ended in
     (for unfinished copies, the same as the returned obs) and info["_final_obs"] says which
-    copies finished; info["episode"] = {"r": return, "l": length} is valid where
-    info["_episode"] (the same mask) is True, as in Gymnasium's RecordEpisodeStatistics.
+    copies finished; info["episode"] = {"r": return, "l": length, "spot": the target's index in
+    scene.targets} is valid where info["_episode"] (the same mask) is True, as in Gymnasium's
+    RecordEpisodeStatistics.
     """
 
     def __init__(self, scene, num_envs=1, seed=None):
@@ -333,7 +337,7 @@ class AGVArena:
         self._forces = np.zeros((len(order), 2))        # FORCE rows; targets and walls get 0
         self._force_buffer, self._state_buffer = pymunk.batch.Buffer(), pymunk.batch.Buffer()
         self._force_buffer.set_float_buf(self._forces)  # a view: writing _forces updates it
-        self.target_positions = np.zeros((n, 2))
+        self.target_positions, self.spot = np.zeros((n, 2)), np.zeros(n, dtype=np.int64)
         self.headings = np.full(n, math.pi / 2)
         self.steps = np.zeros(n, dtype=np.int64)
         self.returns = np.zeros(n)
@@ -369,7 +373,8 @@ class AGVArena:
 
     def _reset_copies(self, idx):
         """Put the copies in idx back at the start, at rest, and draw their targets."""
-        self.target_positions[idx] = self.spots[self.rng.integers(len(self.spots), size=len(idx))]
+        self.spot[idx] = self.rng.integers(len(self.spots), size=len(idx))   # which target
+        self.target_positions[idx] = self.spots[self.spot[idx]]
         for i in idx:
             body = self.bodies[i]
             body.position = tuple(self.origins[i] + self.scene.start)
@@ -430,7 +435,8 @@ class AGVArena:
         truncated = ~touched & (self.steps >= self.scene.max_steps)
         done = terminated | truncated
         info = {"_final_obs": done, "_episode": done,
-                "episode": {"r": self.returns.copy(), "l": self.steps.copy()}}
+                "episode": {"r": self.returns.copy(), "l": self.steps.copy(),
+                            "spot": self.spot.copy()}}
         idx = np.flatnonzero(done)
         if len(idx) == 0:
             obs = self._observe(np.arange(self.num_envs), state)
@@ -583,9 +589,11 @@ class RND(nn.Module):
     Eq. (3): r_i = ||f_hat(s) - f(s)||^2 is large on states unlike those f_hat was trained on,
     i.e. on novel states."""
 
-    def __init__(self, hidden=64, k=64, inputs="all"):
+    def __init__(self, hidden=64, k=64, inputs="all", target_scale=1.0):
         super().__init__()
         self.cols = None if inputs == "all" else RND_INPUTS[inputs]
+        weight = torch.tensor([target_scale if c in (3, 5) else 1.0 for c in RND_INPUTS[inputs]])
+        self.weight = None if target_scale == 1.0 else weight   # Config.rnd_target_scale
         sizes = [len(RND_INPUTS[inputs]), hidden, hidden, k]
         self.f = MLP(sizes, act=nn.LeakyReLU, out_gain=math.sqrt(2))
         self.f_hat = MLP(sizes, act=nn.LeakyReLU, out_gain=math.sqrt(2))
@@ -593,7 +601,8 @@ class RND(nn.Module):
 
     def seen(self, s):
         """The part of the observations s that f and f_hat see."""
-        return s if self.cols is None else s[..., self.cols]
+        x = s if self.cols is None else s[..., self.cols]
+        return x if self.weight is None else x * self.weight.to(x.device)
 
     def r_i(self, s, f_s=None):
         """Eq. (3), one value per state. f_s: f of what RND sees of s, if it is already known
@@ -675,7 +684,7 @@ def make_networks(cfg, device="cpu"):
     """Lines 1-3: the actor-critic (theta) and RND's f (phi) and f_hat (phi_hat), seeded."""
     torch.manual_seed(cfg.seed)
     return (ActorCritic(cfg.hidden, cfg.layers, cfg.std_max, value_heads(cfg)).to(device),
-            RND(cfg.rnd_hidden, cfg.rnd_k, cfg.rnd_input).to(device))
+            RND(cfg.rnd_hidden, cfg.rnd_k, cfg.rnd_input, cfg.rnd_target_scale).to(device))
 
 
 def value_heads(cfg):
@@ -700,7 +709,7 @@ def collect(arena, agent, obs_norm, obs, rng, T):
     s_next = np.zeros((T, N, OBS_DIM), np.float32)   # the final obs where an episode ended
     a = np.zeros((T, N, 2), np.float32)
     r_e, terminated, truncated = np.zeros((T, N)), np.zeros((T, N), bool), np.zeros((T, N), bool)
-    episodes = []   # (return, length, reached the target) of each episode that ended
+    episodes = []   # (return, length, reached the target, target spot) of each that ended
     pi = numpy_policy(agent)   # pi_theta as it is now, in numpy (after train(): for speed)
     for t in range(T):
         s_hat[t] = obs_norm.normalise(obs)
@@ -708,7 +717,8 @@ def collect(arena, agent, obs_norm, obs, rng, T):
         obs, r_e[t], terminated[t], truncated[t], info = arena.step(a[t])   # the env clips a_t
         s_next[t] = info["final_obs"]
         episodes += [(float(info["episode"]["r"][i]), int(info["episode"]["l"][i]),
-                      bool(terminated[t, i])) for i in np.flatnonzero(info["_episode"])]
+                      bool(terminated[t, i]), int(info["episode"]["spot"][i]))
+                     for i in np.flatnonzero(info["_episode"])]
     done = terminated | truncated
     # log pi(a_t|s_t) and V(s_t) of the policy that acted, for all of T_m in one pass: the
     # numbers Eq. (5)'s ratio is taken against. V(s_t+1) for line 16: the next V(s_t), V(obs)
@@ -986,7 +996,7 @@ LIMITS = {**dict.fromkeys(("total_timesteps", "num_envs", "num_steps", "epochs",
                            "hidden", "layers", "rnd_hidden", "rnd_k", "torch_threads"), (1, None)),
           **dict.fromkeys(("n_pre", "warmup_steps", "alpha", "beta", "lr", "rnd_lr", "ent_coef",
                            "vf_coef", "max_grad_norm", "clip_eps", "bound_coef", "r_i_window",
-                           "std_max"), (0, None)),
+                           "std_max", "rnd_target_scale"), (0, None)),
           **dict.fromkeys(("gamma", "gamma_i", "gae_lambda"), (0, 1)), "seed": (0, 2 ** 63 - 1)}
 CHOICES = dict(algo=("rnd_ppo", "ppo"), value_heads=(1, 2), rnd_input=tuple(RND_INPUTS),
                device=("auto", "cpu", "cuda"))
@@ -1231,6 +1241,7 @@ class RunFiles:
         self.rows, self.last_good = [], None   # last_good: the last finished iteration's state
         self.episodes = collections.deque(maxlen=EPISODE_WINDOW)   # (return, length, reached)
         self.settings, self.lock, self.stop = None, None, {"now": 0, "saving": False}
+        self.columns = METRICS
         self.terminal = not quiet and sys.stdout.isatty()   # one progress line, refreshed
 
     def start(self, resume, ckpt, overwrite):
@@ -1251,6 +1262,7 @@ class RunFiles:
             raise RunError(f"{self.out} already holds a run; {go_on}start it again with "
                            "--overwrite")
         scene = scene_from_dict(ckpt["scene"]) if ckpt else get_scene(self.cfg.scene)
+        self.columns = metrics_columns(scene)
         self.settings = dict(config=dataclasses.asdict(self.cfg), scene=json.loads(json.dumps(
             dataclasses.asdict(scene))))   # the scene's tuples as lists
         if ckpt is not None:
@@ -1269,7 +1281,7 @@ class RunFiles:
             if ckpt["config"]["total_timesteps"] != self.cfg.total_timesteps:
                 self.new_length(ckpt["config"]["total_timesteps"])
         write_atomic(self.metrics, lambda f: f.write("".join(
-            map(metrics_line, [None] + self.rows)).encode()))
+            metrics_line(row, self.columns) for row in [None] + self.rows).encode()))
 
     def take_lock(self):
         """One writer per run directory: an flock on run.lock, which the kernel releases when
@@ -1337,17 +1349,18 @@ class RunFiles:
         check_finite(record, self.step)
         self.episodes.extend(record["episodes"])
         elapsed = time.perf_counter() - self.t0
-        ep = np.array(self.episodes, dtype=float).reshape(-1, 3)
-        mean = lambda k: ep[:, k].mean() if len(ep) else math.nan
+        ep = np.array(self.episodes, dtype=float).reshape(-1, 4)
+        mean = lambda k, rows=slice(None): ep[rows, k].mean() if len(ep[rows]) else math.nan
         row = dict(global_step=global_step, wall_s=self.wall0 + elapsed,
                    sps=(global_step - self.step0) / elapsed, return_mean=mean(0),
                    ep_len_mean=mean(1), success_rate=mean(2), episodes=len(ep),
-                   **metrics_of(record, self.cfg))
+                   **metrics_of(record, self.cfg), **{   # a dynamic scene's targets one by one
+                       col: mean(2, ep[:, 3] == k) for k, col in enumerate(self.columns[len(METRICS):])})
         before, self.step = self.step, global_step
         self.rows.append(row)
         try:
             with open(self.metrics, "a") as f:
-                f.write(metrics_line(row))
+                f.write(metrics_line(row, self.columns))
         except OSError as e:
             raise RunError(f"cannot write {self.metrics}: {e.strerror}") from None
         self.last_good = self.checkpoint(record["state"], global_step, row["wall_s"])
@@ -1516,7 +1529,7 @@ def load_checkpoint(path, device="cpu", fit=False):
     try:   # the device it trained on need not be this machine's: run() takes its own
         cfg = validate(Config(**{**ckpt["config"], "device": "auto"}),
                        scene_from_dict(ckpt["scene"]))
-        if ckpt["global_step"] < 0 or not all(isinstance(e, list) and len(e) == 3 and all(
+        if ckpt["global_step"] < 0 or not all(isinstance(e, list) and len(e) == 4 and all(
                 isinstance(x, (int, float)) for x in e) for e in ckpt["episodes"]):
             raise ValueError("its step or its episodes are not what training writes")
         for key in ("rng", "arena_rng"):   # states that numpy's generator takes
@@ -1564,10 +1577,17 @@ def scene_from_dict(d):
     return check_scene(Scene(**d))
 
 
-def metrics_line(row):
+def metrics_columns(scene):
+    """metrics.csv's columns: METRICS, and in a dynamic scene the success rate of each target
+    spot in the same window (success_spot0, ...: which target a run misses, and since when)."""
+    return METRICS + tuple(f"success_spot{k}" for k in range(len(scene.targets)) if
+                           len(scene.targets) > 1)
+
+
+def metrics_line(row, columns=METRICS):
     """One line of metrics.csv; None gives the header."""
-    return ",".join(METRICS if row is None else (  # steps and counts exact: 1002048, not 1e6
-        str(row[k]) if isinstance(row[k], int) else f"{row[k]:.6g}" for k in METRICS)) + "\n"
+    return ",".join(columns if row is None else (  # steps and counts exact: 1002048, not 1e6
+        str(row[k]) if isinstance(row[k], int) else f"{row[k]:.6g}" for k in columns)) + "\n"
 
 
 def read_metrics(path):
@@ -1580,9 +1600,11 @@ def read_metrics(path):
     try:
         with open(path) as f:
             header, *lines, _ = f.read().split("\n")
-        if header.split(",") != list(METRICS):
+        names = header.split(",")
+        if names[:len(METRICS)] != list(METRICS) or any(
+                not name.startswith("success_spot") for name in names[len(METRICS):]):
             raise ValueError("its header is not the one this program writes")
-        return [dict(zip(METRICS, map(number, line.split(",")), strict=True)) for line in lines]
+        return [dict(zip(names, map(number, line.split(",")), strict=True)) for line in lines]
     except (ValueError, UnicodeDecodeError) as e:
         raise RunError(f"{path} is damaged ({first_line(e)}); move it away, or start the run "
                        "again with --overwrite") from None
