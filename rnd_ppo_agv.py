@@ -90,10 +90,10 @@ class Config:
     gamma: float = _setting(None, "discount of r_e (of r with one value head)")
     gamma_i: float = _setting(0.99, "discount of r_i (line 13, and r_i's value head)")
     gae_lambda: float = _setting(0.95, "GAE lambda (Eq. 4 is lambda = 1)")
-    lr: float = _setting(3e-4, "Adam step size of policy and critic (line 20)")
-    rnd_lr: float = _setting(1e-3, "Adam step size of the predictor f_hat (line 12)")
-    ent_coef: float = _setting(0.01, "weight of the entropy bonus (line 20)")
-    vf_coef: float = _setting(0.5, "weight of the critic's squared error (line 20)")
+    lr: float = _setting(3e-4, "Adam step size of policy and critic (line 19)")
+    rnd_lr: float = _setting(1e-3, "Adam step size of the predictor f_hat (line 11)")
+    ent_coef: float = _setting(0.01, "weight of the entropy bonus (line 19)")
+    vf_coef: float = _setting(0.5, "weight of the critic's squared error (line 19)")
     max_grad_norm: float = _setting(0.5, "gradient norm clip of each PPO step")
     hidden: int = _setting(128, "units per hidden layer of policy and critic")
     layers: int = _setting(2, "hidden layers of policy and critic")
@@ -644,7 +644,7 @@ def bounds_loss(mu):
 
 
 def total_loss(agent, mb, cfg):
-    """Line 20's loss on a minibatch: Eq. (6)'s clipped policy loss, plus the critic's squared
+    """Line 19's loss on a minibatch: Eq. (6)'s clipped policy loss, plus the critic's squared
     error (summed over value heads), minus an entropy bonus, plus the bounds penalty. Returns
     the loss and its terms."""
     mu, log_std = agent.gaussian(mb["s_hat"])
@@ -693,7 +693,7 @@ def value_heads(cfg):
 
 
 def learning_rate(cfg, global_step):
-    """Adam's step size for the iteration that starts at global_step (lines 4 and 20)."""
+    """Adam's step size for the iteration that starts at global_step (lines 4 and 19)."""
     return cfg.lr * (1.0 - global_step / cfg.total_timesteps if cfg.lr_decay else 1.0)
 
 
@@ -762,7 +762,7 @@ def train_predictor(rnd, rnd_opt, s_next_hat, n_pre, batch_size, rng):
 
 def ppo_update(agent, opt, data, cfg, rng):
     """Lines 17-20: E epochs over T_m, each shuffled and cut into minibatches of B, an Adam step
-    on line 20's loss for each. Returns, per epoch, what each minibatch's step saw: its loss
+    on line 19's loss for each. Returns, per epoch, what each minibatch's step saw: its loss
     terms and the log-ratio of Eq. (5), detached."""
     epochs, n = [], len(data["s_hat"])
     for _ in range(cfg.epochs):
@@ -874,15 +874,11 @@ def train(cfg, start=None):
 # check that it gives the same numbers (to the bit, or to float32 rounding where it says so).
 
 class Adam:
-    """Adam (Kingma and Ba, 2015), the optimiser of lines 12 and 20, written out step by step as
-    torch.optim.Adam computes it (its single-tensor path: on one torch thread, the same numbers
-    bit for bit). Why not torch's own: creating a first torch.optim optimiser imports
-    torch._dynamo, 0.8 s of start-up.
-
-    The parameters are gathered into one flat vector, `flat`, and each becomes a view into it,
-    so that a step is five tensor operations on all the numbers at once instead of five per
-    weight and bias: on networks this small each operation's fixed cost, not its arithmetic, is
-    what a step spends (the same numbers: each number gets the same arithmetic)."""
+    """Adam (Kingma and Ba, 2015), the optimiser of lines 11 and 19, as torch.optim.Adam's
+    single-tensor path computes it (the same numbers, bit for bit, on one thread), on one flat
+    vector that the parameters are views into: a step is five tensor operations, not five per
+    weight and bias, and on networks this small each operation's fixed cost is what a step
+    spends. (A first torch.optim optimiser also imports torch._dynamo: 0.8 s of start-up.)"""
 
     def __init__(self, params, lr, betas=(0.9, 0.999), eps=1e-8):
         self.params, self.lr, self.betas, self.eps, self.steps = list(params), lr, betas, eps, 0
@@ -894,10 +890,9 @@ class Adam:
         self.v = torch.zeros_like(self.flat)   # ... and of its square
         self.g, self.denom = torch.zeros_like(self.flat), torch.zeros_like(self.flat)   # scratch
 
-    def per_parameter(self, flat):
-        """A flat vector such as flat, m or v as one view per parameter, in its shape."""
-        return [x.view_as(p) for x, p in
-                zip(flat.split([p.numel() for p in self.params]), self.params)]
+    def per_parameter(self, flat):   # flat, m or v as one view per parameter, in its shape
+        return [x.view_as(p) for x, p in zip(flat.split([p.numel() for p in self.params]),
+                                             self.params)]
 
     def zero_grad(self):
         for p in self.params:
@@ -905,10 +900,8 @@ class Adam:
 
     @torch.no_grad()
     def step(self, max_grad_norm=math.inf):
-        """One step on the gradients of the last backward(), first scaled down together to a
-        norm of at most max_grad_norm (PPO's gradient clipping, as in
-        torch.nn.utils.clip_grad_norm_, which takes the norm per tensor first and so rounds it
-        differently in the last bits)."""
+        """One step on the last backward()'s gradients, first scaled down together to a norm
+        of at most max_grad_norm (clip_grad_norm_'s clip, its norm rounded otherwise)."""
         g = torch.cat([p.grad.reshape(-1) for p in self.params], out=self.g)   # flat
         if max_grad_norm < math.inf:
             norm = torch.linalg.vector_norm(g)   # of all the gradients together
@@ -987,8 +980,7 @@ def observe_restarts(arena, idx, state):
 # Input checks: settings and scenes that cannot train are refused before anything runs
 # =============================================================================================
 
-def field_type(field):
-    """The type of a Config field (its annotation, a string under `from __future__`)."""
+def field_type(field):   # a Config field's annotation, a string under `from __future__`
     return {"int": int, "float": float, "str": str, "bool": bool}.get(field.type, field.type)
 
 
@@ -1080,16 +1072,14 @@ def check_scene(scene):
 
 @functools.cache   # once per layout: an arena is built many times
 def warn_if_unreachable(scene):
-    """A warning for every target that the AGV cannot touch from the start (a flood fill over
-    cells of 10 cm, coarser in arenas over 20 m so that it stays quick: side / 200)."""
+    """A warning for every target the AGV cannot touch from the start (cells of side / 200)."""
     for target in scene.targets:
         if not can_touch(scene, target, res=max(0.1, scene.side / 200)):
             warnings.warn(f"scene {scene.name!r}: the AGV cannot reach target {target} from "
                           "the start: the shelves leave no way wide enough", stacklevel=3)
 
 
-def can_touch(scene, target, res=0.1):
-    """Whether the AGV's centre can get within touching distance of `target` from the start."""
+def can_touch(scene, target, res=0.1):   # can the AGV get to touch `target` from the start?
     reach, (x, z) = reachable_cells(scene, res)
     return bool((reach & (np.hypot(x - target[0], z - target[1])
                           <= AGV_RADIUS + TARGET_RADIUS)).any())
@@ -1120,8 +1110,7 @@ def reachable_cells(scene, res=0.1):
         reach = grown
 
 
-def box_distance(point, box):
-    """Euclidean distance from a point (x, z) to an axis-aligned box (0 inside it)."""
+def box_distance(point, box):   # from a point (x, z) to an axis-aligned box (0 inside it)
     dx = max(box[0] - point[0], 0.0, point[0] - box[2])
     dz = max(box[1] - point[1], 0.0, point[1] - box[3])
     return math.hypot(dx, dz)
@@ -1154,8 +1143,7 @@ class RunError(Exception):
 
 
 class Interrupted(KeyboardInterrupt):
-    """A signal (Ctrl-C, SIGTERM, SIGHUP) stopped a run after saving it; the message says what
-    model.pt holds. main() exits with 128 + the signal's number, as a shell reports it."""
+    """A signal stopped a run after saving it; main() exits with 128 + its number."""
 
     def __init__(self, message, signum=signal.SIGINT):
         super().__init__(message)
@@ -1164,15 +1152,11 @@ class Interrupted(KeyboardInterrupt):
 
 def run(cfg, resume=None, overwrite=False, quiet=False):
     """Trains cfg with train() (Algorithm 1) and keeps its records in the run directory, which
-    it returns: config.json, a metrics.csv row per iteration, model.pt every CHECKPOINT_EVERY
-    iterations and at the end, curves.png. `resume` is a model.pt whose run goes on, in its
-    own directory. A new run refuses a directory that holds a run, unless `overwrite`.
-
-    A signal finishes the current iteration, saves everything and raises Interrupted, which
-    says how to continue; a NaN or inf in a loss raises FloatingPointError naming it, after
-    saving the last good iteration. A bad file or place raises RunError. Nothing is written
-    before every setting and file has been checked.
-    """
+    it returns. `resume`: a model.pt whose run goes on, in its own directory; a new run refuses
+    a directory that holds a run, unless `overwrite`. A signal finishes the iteration, saves and
+    raises Interrupted, which says how to continue; a NaN loss raises FloatingPointError after
+    saving the last good iteration; a bad file or place raises RunError. Nothing is written
+    before every setting and file has been checked."""
     start = load_checkpoint(resume, fit=True) if resume else None
     if resume:
         cfg = dataclasses.replace(cfg, out=resume_dir(cfg, resume))
@@ -1191,9 +1175,8 @@ def run(cfg, resume=None, overwrite=False, quiet=False):
 
 def metrics_of(record, cfg):
     """The metrics.csv columns of one iteration's record, but for the episode statistics."""
-    state, last = record["state"], record["updates"][-1][-1]
-    kls = []   # the steps' approximate KL (http://joschu.net/blog/kl-approx.html), last epoch
-    for step in record["updates"][-1]:
+    state, last, kls = record["state"], record["updates"][-1][-1], []
+    for step in record["updates"][-1]:   # approximate KL (joschu.net/blog/kl-approx.html)
         log_ratio = step["logp"] - step["logp_old"]
         kls.append(((log_ratio.exp() - 1) - log_ratio).mean().item())
     return dict(
@@ -1210,9 +1193,7 @@ def metrics_of(record, cfg):
         explained_var=explained_variance(record["ret"].sum(-1), record["v"].sum(-1)))
 
 
-def explained_variance(ret, v):
-    """1 - Var(returns - V) / Var(returns): 1 for a perfect critic, 0 for one no better than
-    the mean, negative for a worse one."""
+def explained_variance(ret, v):   # 1: a perfect critic; 0: no better than the mean
     return float(1 - np.var(ret - v) / max(np.var(ret), 1e-12))
 
 
@@ -1229,25 +1210,22 @@ def check_finite(record, step):
 
 
 class RunFiles:
-    """Everything run() writes, in run_dir(cfg): config.json at the start, one metrics.csv
-    row appended per iteration, model.pt every CHECKPOINT_EVERY iterations and on leaving the
-    `with` block (the end, a signal, a NaN stop), model_25pct.pt ... at the iteration that
-    passes 25 % ... of total_timesteps, curves.png at the end."""
+    """Everything run() writes, in run_dir(cfg): config.json at the start, a metrics.csv row
+    per iteration, model.pt every CHECKPOINT_EVERY iterations and on leaving the `with` block
+    (the end, a signal, a NaN), model_25pct.pt ... at 25 % ... of training, curves.png."""
 
     def __init__(self, cfg, quiet):
         self.cfg, self.quiet, self.out = cfg, quiet, run_dir(cfg)
-        self.metrics = os.path.join(self.out, "metrics.csv")
+        self.metrics, self.columns = os.path.join(self.out, "metrics.csv"), METRICS
         self.t0, self.wall0, self.step0, self.step = time.perf_counter(), 0.0, 0, 0
         self.rows, self.last_good = [], None   # last_good: the last finished iteration's state
         self.episodes = collections.deque(maxlen=EPISODE_WINDOW)   # (return, length, reached)
         self.settings, self.lock, self.stop = None, None, {"now": 0, "saving": False}
-        self.columns = METRICS
         self.terminal = not quiet and sys.stdout.isatty()   # one progress line, refreshed
 
     def start(self, resume, ckpt, overwrite):
-        """Lock, check, then write: a fresh run refuses a directory that holds a run (unless
-        `overwrite`: then it removes RUN_FILES), a resumed one refuses another run's checkpoint
-        and to rewind its own. Only config.json and metrics.csv are written here."""
+        """Lock, check, then write config.json and metrics.csv: a fresh run refuses a directory
+        that holds a run (unless `overwrite`: then it removes RUN_FILES)."""
         model, config = snapshot_path(self.out, 100), os.path.join(self.out, "config.json")
         if os.path.exists(self.out) and not os.path.isdir(self.out):
             raise RunError(f"the run directory {self.out!r} is a file")
@@ -1275,9 +1253,8 @@ class RunFiles:
         write_atomic(config, lambda f: f.write(json.dumps(dataclasses.asdict(self.cfg),
                                                           indent=2).encode()))
         if ckpt is not None:
-            self.wall0 = ckpt["wall_s"]
+            self.wall0, self.rows = ckpt["wall_s"], [r for r in held if r["global_step"] <= self.step0]
             self.episodes.extend(map(tuple, ckpt["episodes"]))
-            self.rows = [r for r in held if r["global_step"] <= self.step0]
             if ckpt["config"]["total_timesteps"] != self.cfg.total_timesteps:
                 self.new_length(ckpt["config"]["total_timesteps"])
         write_atomic(self.metrics, lambda f: f.write("".join(
@@ -1305,43 +1282,42 @@ class RunFiles:
 
     def check_own_run(self, resume, ckpt, held, config):
         """A checkpoint goes on only in its own run, and only forwards: its settings those of
-        config.json (but for where and how long it runs), its step a row of metrics.csv, not
-        behind the directory's model.pt, and short of total_timesteps."""
-        free, model = ("total_timesteps", "device", "torch_threads", "out"), snapshot_path(
-            self.out, 100)
+        config.json (but where and how long it runs), its step a row of metrics.csv, not behind
+        the directory's model.pt, and short of total_timesteps."""
+        model, free = snapshot_path(self.out, 100), ("total_timesteps", "device", "torch_threads",
+                                                     "out")
         on_disk = read_json(config) if os.path.isfile(config) else ckpt["config"]
         differ = sorted(k for k in set(on_disk) | set(ckpt["config"]) if k not in free
                         and on_disk.get(k) != ckpt["config"].get(k))
-        if differ:
-            raise RunError(f"{resume} is not the run of {config}: they differ in "
-                           f"{', '.join(differ)}; resume it in a directory of its own")
-        if held and self.step0 not in [r["global_step"] for r in held]:
-            raise RunError(f"{resume} is at step {self.step0:,}, a step that {self.metrics} "
-                           "never logged: it is not this directory's run")
-        if self.step0 >= self.cfg.total_timesteps:
-            raise RunError(f"{resume} is at step {self.step0:,}, at or past total_timesteps "
-                           f"{self.cfg.total_timesteps:,}; give a larger --total-timesteps")
         ahead = load_checkpoint(model)["global_step"] if os.path.exists(model) and \
             not os.path.samefile(resume, model) else 0
-        if ahead > self.step0:
-            raise RunError(f"{resume} is at step {self.step0:,}, but its run went on to step "
-                           f"{ahead:,} ({model}): resuming would drop what came after; copy "
-                           "it into a new directory to branch off there")
+        for refused, why in (
+                (differ, f"is not the run of {config}: they differ in {', '.join(differ)}; "
+                         "resume it in a directory of its own"),
+                (held and self.step0 not in [r["global_step"] for r in held],
+                 f"is at step {self.step0:,}, a step that {self.metrics} never logged: it is "
+                 "not this directory's run"),
+                (self.step0 >= self.cfg.total_timesteps, f"is at step {self.step0:,}, at or "
+                 f"past total_timesteps {self.cfg.total_timesteps:,}; give a larger one"),
+                (ahead > self.step0, f"is at step {self.step0:,}, but its run went on to step "
+                 f"{ahead:,} ({model}): resuming would drop what came after; copy it into a "
+                 "new directory to branch off there")):
+            if refused:
+                raise RunError(f"{resume} {why}")
 
     def new_length(self, old_total):
-        """A resumed run with a new total_timesteps goes on as if it had been planned that long:
-        with --lr-decay the learning rate is the new length's schedule, and new snapshots are
-        taken at 25 % ... of it. The old ones are renamed model_step<step>.pt."""
+        """A resumed run with a new total_timesteps goes on as if planned that long: --lr-decay
+        follows the new schedule, snapshots come at 25 % ... of it, the old ones are renamed."""
         for pct in SNAPSHOTS:
             path = snapshot_path(self.out, pct)
             if os.path.exists(path):
                 step = load_checkpoint(path)["global_step"]
                 os.replace(path, os.path.join(self.out, f"model_step{step}.pt"))
         if not self.quiet:
-            lr = (f"the learning rate follows the new length's schedule "
-                  f"({learning_rate(self.cfg, self.step0):.3g} now); " if self.cfg.lr_decay else "")
             print(f"changing the run's length from {old_total:,} to {self.cfg.total_timesteps:,}"
-                  f" steps: {lr}the old snapshots are now model_step<step>.pt", flush=True)
+                  " steps: the old snapshots are now model_step<step>.pt" + (
+                      f"; the learning rate is {learning_rate(self.cfg, self.step0):.3g} now"
+                      if self.cfg.lr_decay else ""), flush=True)
 
     def log(self, record):
         """One iteration done: a metrics row, a progress line, checkpoints when due."""
@@ -1374,9 +1350,8 @@ class RunFiles:
                   end="" if self.terminal and global_step < total else "\n", flush=True)
 
     def checkpoint(self, state, global_step, wall_s):
-        """model.pt's content: only tensors, numbers, strings, lists and dicts (weights_only),
-        as a copy that training will not change: the parts' tensors cloned, the rest built new
-        (the settings, which never change, once per run)."""
+        """model.pt's content, as a copy that training will not change: only tensors, numbers,
+        strings, lists and dicts (weights_only), the parts' tensors cloned."""
         ckpt = {name: cloned(state_of(state[name])) for name in PARTS}
         ckpt.update(global_step=global_step, wall_s=wall_s, episodes=list(map(list, self.episodes)),
                     rng=state["rng"].bit_generator.state,
@@ -1465,9 +1440,11 @@ def run_dir(cfg):
     return cfg.out or os.path.join("runs", f"{cfg.scene}__{cfg.algo}__s{cfg.seed}")
 
 
-def cloned(x):
-    """A copy of a state_dict that training will not change: tensors cloned, containers
-    rebuilt (copy.deepcopy does the same, ten times slower)."""
+def snapshot_path(out, pct):   # the checkpoint after pct % of training (100: model.pt)
+    return os.path.join(out, "model.pt" if pct == 100 else f"model_{pct}pct.pt")
+
+
+def cloned(x):   # a state_dict's copy: tensors cloned (copy.deepcopy is ten times slower)
     if isinstance(x, dict):
         return {k: cloned(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
@@ -1476,10 +1453,10 @@ def cloned(x):
 
 
 def write_atomic(path, write):
-    """Write a file through `write(f)` into a temporary file, then rename it over `path`: a
-    crash, a signal or a full disk mid-write leaves the previous complete file and no .tmp.
-    The temporary name holds the process id, so that two runs never write the same one."""
-    path = os.path.realpath(path)   # through a symbolic link: the link stays, its file changes
+    """Write a file through `write(f)` into a temporary file named after the process, then
+    rename it over `path`: a crash, a signal or a full disk mid-write leaves the previous
+    complete file and no .tmp. Through a symbolic link, the link stays and its file changes."""
+    path = os.path.realpath(path)
     tmp = f"{path}.{os.getpid()}.tmp"
     try:
         with open(tmp, "wb") as f:
@@ -1493,11 +1470,6 @@ def write_atomic(path, write):
         kept = "; the previous file is kept" if os.path.exists(path) else ""
         raise RunError(f"cannot write {path}: " + ("no space left on the device" if
                        e.errno == errno.ENOSPC else str(e.strerror or e)) + kept) from None
-
-
-def snapshot_path(out, pct):
-    """The checkpoint of run directory `out` after pct % of training (100: model.pt)."""
-    return os.path.join(out, "model.pt" if pct == 100 else f"model_{pct}pct.pt")
 
 
 CHECKPOINT_KEYS = dict(config=dict, scene=dict, global_step=int, wall_s=(int, float),
@@ -1558,8 +1530,7 @@ def load_part(part, ckpt, name, path):
             from None
 
 
-def first_line(error):
-    """The gist of an error message: its first sentence."""
+def first_line(error):   # the gist of an error message: its first sentence
     return (str(error).strip().splitlines() or [type(error).__name__])[0].split(". ")[0]
 
 
@@ -1572,14 +1543,13 @@ def resume_dir(cfg, resume):
     return cfg.out or where
 
 
-def scene_from_dict(d):
-    """A Scene from dataclasses.asdict(scene): the checkpoint keeps the layout it trained on."""
+def scene_from_dict(d):   # the layout a checkpoint trained on, from dataclasses.asdict(scene)
     return check_scene(Scene(**d))
 
 
 def metrics_columns(scene):
-    """metrics.csv's columns: METRICS, and in a dynamic scene the success rate of each target
-    spot in the same window (success_spot0, ...: which target a run misses, and since when)."""
+    """METRICS, and in a dynamic scene each target spot's success rate in the same window
+    (success_spot0, ...: which target a run misses, and since when)."""
     return METRICS + tuple(f"success_spot{k}" for k in range(len(scene.targets)) if
                            len(scene.targets) > 1)
 
@@ -1591,9 +1561,9 @@ def metrics_line(row, columns=METRICS):
 
 
 def read_metrics(path):
-    """metrics.csv as a list of dicts of numbers, steps and counts as exact ints ([] if there
-    is no such file). Every complete line ends in a newline: what follows the last one, a row
-    cut short by a crash, is left out. A damaged file is a RunError that names it."""
+    """metrics.csv as a list of dicts of numbers, steps and counts exact ints ([] if there is no
+    such file). What follows the last newline, a row cut short by a crash, is left out. A
+    damaged file is a RunError that names it."""
     if not os.path.isfile(path):
         return []
     number = lambda x: int(x) if x.lstrip("-").isdigit() else float(x)
@@ -1615,10 +1585,10 @@ def read_json(path):
     try:
         with open(path) as f:
             data = json.load(f)
+        if not isinstance(data, dict):
+            raise ValueError("it holds no settings")
     except (ValueError, UnicodeDecodeError) as e:
         raise RunError(f"{path} is damaged ({first_line(e)}); move it away") from None
-    if not isinstance(data, dict):
-        raise RunError(f"{path} is damaged (it holds no settings); move it away")
     return data
 
 
@@ -2305,15 +2275,15 @@ PHASES = {"env: physics": (AGVArena, "step"), "env: rays and observation": (AGVA
           "PPO update (lines 17-20)": ("ppo_update",), "run files": (RunFiles, "log")}
 
 
-def timed_run(cfg):
-    """Steps/s of a run() of cfg and the seconds of each phase of its iterations (the loop,
-    from the first collect() to the last log(): "start-up" is what comes before), found by
-    wrapping the phases' functions: nothing inside train() knows it is timed."""
+def timed_run(cfg, timed=True):
+    """Steps/s of a run() of cfg and, if `timed`, the seconds of each phase of its loop (from
+    the first collect() on; "start-up" is what comes before), found by wrapping the phases'
+    functions: nothing inside train() knows it is timed."""
     module, seconds, stack, clock = sys.modules[__name__], collections.defaultdict(float), [], {}
 
     def wrap(phase, real):
-        def timed(*args, **kw):
-            if phase == "policy (line 5)" and "loop" not in clock:   # the first iteration
+        def timed_call(*args, **kw):
+            if "loop" not in clock and phase == "policy (line 5)":   # the first iteration
                 clock["loop"] = time.perf_counter()
                 seconds.clear()
             stack.append(0.0)
@@ -2326,9 +2296,8 @@ def timed_run(cfg):
                 if stack:
                     stack[-1] += spent
                 clock["end"] = time.perf_counter()
-        return timed
-    owners = {phase: (module, *where) if len(where) == 1 else where for phase, where in
-              PHASES.items()}
+        return timed_call
+    owners = {p: (module, *w) if len(w) == 1 else w for p, w in PHASES.items()} if timed else {}
     real = {phase: getattr(*where) for phase, where in owners.items()}
     with tempfile.TemporaryDirectory() as out:
         begin = time.perf_counter()
@@ -2340,56 +2309,43 @@ def timed_run(cfg):
             for phase, (owner, name) in owners.items():
                 setattr(owner, name, real[phase])
         sps = read_metrics(os.path.join(out, "metrics.csv"))[-1]["sps"]
-    seconds["other lines (6, 13-16)"] = clock["end"] - clock["loop"] - sum(seconds.values())
-    seconds["start-up"] = clock["loop"] - begin
+    if timed:
+        seconds["other lines (6, 13-16)"] = clock["end"] - clock["loop"] - sum(seconds.values())
+        seconds["start-up"] = clock["loop"] - begin
     return sps, seconds
 
 
-def plain_sps(cfg):
-    """Steps/s of a run() of cfg, nothing timed inside."""
-    with tempfile.TemporaryDirectory() as out:
-        run(dataclasses.replace(cfg, out=out), quiet=True)
-        return read_metrics(os.path.join(out, "metrics.csv"))[-1]["sps"]
-
-
 def benchmark(cfg, train_steps=51_200):
-    """--benchmark: env steps/s at 1, 16 and 64 envs; where one training iteration's time goes
-    for both algorithms with the given settings; training steps/s at 16, 32 and 64 envs with
-    the same number of decisions per iteration."""
+    """--benchmark: env steps/s; where a training iteration's time goes, for both algorithms;
+    training steps/s with nothing timed inside, at 16, 32 and 64 envs of as many decisions."""
     import matplotlib
     validate(cfg)
     print(f"machine: {os.cpu_count()} cores; torch {torch.__version__} on {cfg.torch_threads} "
-          f"thread(s), numpy {np.__version__}, pymunk {pymunk.version}, "
-          f"matplotlib {matplotlib.__version__}")
-    for n in (1, 16, 64):
-        print(f"  env    {cfg.scene}, num_envs={n:3d}, random actions: "
-              f"{benchmark_env(cfg.scene, n):9,.0f} env-steps/s")
+          f"thread(s), numpy {np.__version__}, pymunk {pymunk.version}, matplotlib "
+          f"{matplotlib.__version__}\nenv steps/s, {cfg.scene}, random actions: " + ", ".join(
+              f"{benchmark_env(cfg.scene, n):,.0f} at {n} envs" for n in (1, 16, 64)))
     cfg = dataclasses.replace(cfg, total_timesteps=train_steps)
     iterations = math.ceil((train_steps - cfg.warmup_steps) / (cfg.num_envs * cfg.num_steps))
     print(f"\none iteration ({cfg.num_envs} envs x {cfg.num_steps} decisions), the mean of "
-          f"{iterations} in a {train_steps:,}-step run on {cfg.scene}:")
-    results = {algo: timed_run(for_algo(cfg, algo)) for algo in ("rnd_ppo", "ppo")}
+          f"{iterations} in a {train_steps:,}-step run on {cfg.scene}:\n  {'phase':30s}"
+          f"{'rnd_ppo':>18s}{'ppo':>18s}")
+    results = [timed_run(for_algo(cfg, algo))[1] for algo in ("rnd_ppo", "ppo")]
     phases = list(PHASES) + ["other lines (6, 13-16)"]
-    print(f"  {'phase':34s}" + "".join(f"{algo:>20s}" for algo in results))
     for phase in phases + ["start-up"]:
         cells = []
-        for sps, seconds in results.values():
-            per_iteration = sum(seconds[p] for p in phases) / iterations
-            ms = seconds.get(phase, 0.0) / (1 if phase == "start-up" else iterations) * 1e3
-            share = "" if phase == "start-up" else f"{ms / per_iteration / 10:4.0f} %"
-            cells.append(f"{ms:8.1f} ms {share:>6s}")
-        print(f"  {phase + (' (once)' if phase == 'start-up' else ''):34s}" + "".join(
-            f"{c:>20s}" for c in cells))
-    print(f"  {'training steps/s (timed)':34s}" + "".join(f"{sps:17,.0f}   " for sps, _ in
-                                                          results.values()))
+        for seconds in results:
+            total = sum(seconds[p] for p in phases)
+            share = "" if phase == "start-up" else f"{seconds[phase] / total:5.0%}"
+            ms = seconds[phase] * 1e3 / (1 if phase == "start-up" else iterations)
+            cells.append(f"{ms:8.1f} ms {share:>5s}")
+        print(f"  {phase + (' (once)' if phase == 'start-up' else ''):30s}" +
+              "".join(f"{c:>18s}" for c in cells))
     steps = cfg.num_envs * cfg.num_steps
-    print(f"\ntraining steps/s at {steps} decisions per iteration, nothing timed inside:")
-    for n in (16, 32, 64):
-        if steps % n == 0:
-            row = [plain_sps(dataclasses.replace(for_algo(cfg, algo), num_envs=n,
-                                                 num_steps=steps // n)) for algo in ALGOS[::-1]]
-            print(f"  num_envs {n:3d} x num_steps {steps // n:3d}: rnd_ppo {row[0]:8,.0f}, "
-                  f"ppo {row[1]:8,.0f}")
+    print(f"\ntraining steps/s, nothing timed inside, {steps} decisions per iteration:")
+    for n in (n for n in (16, 32, 64) if steps % n == 0):
+        row = [timed_run(dataclasses.replace(for_algo(cfg, algo), num_envs=n, num_steps=steps // n),
+                         timed=False)[0] for algo in ("rnd_ppo", "ppo")]
+        print(f"  {n:3d} envs x {steps // n:3d} decisions: rnd_ppo {row[0]:8,.0f}, ppo {row[1]:8,.0f}")
 
 
 # =============================================================================================

@@ -319,6 +319,21 @@ def test_observation_layout_at_the_start():
     np.testing.assert_array_equal(rays[3], [0, 0, 1, 1])
 
 
+def test_ray_k_points_at_k_times_36_degrees_and_the_forward_rays_20_apart():
+    # Section II: 10 rays over 360 degrees (k x 36 from the heading) and 7 over 120 degrees
+    # facing forward (-60, -40, ..., 60). A target 15 m away, 1.9 degrees wide, is hit by
+    # exactly the rays within 1.9 degrees of its direction (heading +z at the start).
+    offsets = [k * 36.0 for k in range(10)] + [-60.0 + 20 * j for j in range(7)]
+    for direction in [k * 36.0 for k in range(10)] + [-40.0, 20.0, 60.0]:
+        angle = math.radians(90 + direction)
+        spot = (15 * math.cos(angle), 15 * math.sin(angle))
+        rays = agv.AGVArena(open_scene(side=40.0, targets=(spot,))).reset()[0][0, 8:].reshape(17, 4)
+        width = math.degrees(math.asin(agv.TARGET_RADIUS / 15))
+        expected = [abs((o - direction + 180) % 360 - 180) < width for o in offsets]
+        assert list(rays[:, 1] == 1) == expected, direction
+        np.testing.assert_allclose(rays[expected, 3], (15 - agv.TARGET_RADIUS) / 20, rtol=1e-6)
+
+
 def test_sensors_turn_with_the_heading():
     arena = agv.AGVArena(open_scene(targets=((0.0, 8.0),), max_steps=500))
     arena.reset()
@@ -528,6 +543,31 @@ def test_clipped_loss_by_hand():
     assert loss.item() == pytest.approx(-(1.2 - 0.8 + 2.2) / 3, rel=1e-6)
 
 
+def test_line_19_s_loss_is_policy_plus_value_minus_entropy_plus_bounds_term_by_term():
+    cfg = agv.Config(vf_coef=0.3, ent_coef=0.07, bound_coef=0.9, clip_eps=0.2)
+    agent, _ = agv.make_networks(dataclasses.replace(cfg, hidden=16))   # two value heads
+    with torch.no_grad():
+        agent.actor.linears[-1].bias.fill_(1.2)   # means outside the box: a bounds penalty
+    g = torch.Generator().manual_seed(0)
+    mb = dict(s_hat=torch.randn(6, agv.OBS_DIM, generator=g), a=torch.randn(6, 2, generator=g),
+              logp=torch.randn(6, generator=g) - 3, adv=torch.randn(6, generator=g),
+              ret=torch.randn(6, 2, generator=g))
+    loss, terms = agv.total_loss(agent, mb, cfg)
+    with torch.no_grad():
+        mu, std = agent.actor(mb["s_hat"]), agent.std()
+        logp = torch.distributions.Normal(mu, std).log_prob(mb["a"]).sum(-1)
+        ratio = (logp - mb["logp"]).exp()
+        policy = -torch.minimum(ratio * mb["adv"], ratio.clamp(0.8, 1.2) * mb["adv"]).mean()
+        value = 0.5 * ((agent.critic(mb["s_hat"]) - mb["ret"]) ** 2).sum(1).mean()   # heads
+        entropy = torch.distributions.Normal(mu[0], std).entropy().sum()
+        bounds = ((mu.abs() - 1).clamp(min=0) ** 2).sum(1).mean()
+    assert bounds > 0
+    for name, by_hand in (("policy_loss", policy), ("value_loss", value), ("entropy", entropy)):
+        torch.testing.assert_close(terms[name].detach(), by_hand, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(loss.detach(), policy + 0.3 * value - 0.07 * entropy + 0.9 * bounds,
+                               rtol=1e-5, atol=1e-6)
+
+
 def test_rnd_reward_falls_on_a_repeated_observation_and_stays_high_on_unseen_ones():
     torch.manual_seed(0)
     rnd = agv.RND()
@@ -560,6 +600,24 @@ def test_rnd_on_position_sees_only_where_the_agv_and_its_target_are():
     assert not torch.equal(rnd.r_i(s), rnd.r_i(target_moved))
     assert not torch.equal(whole.r_i(s), whole.r_i(rays_changed))   # the paper's sees them all
     assert rnd.f.linears[0].in_features == 4 and whole.f.linears[0].in_features == agv.OBS_DIM
+
+
+def test_eq3_r_i_is_the_squared_norm_of_the_predictor_s_error():
+    rnd = agv.RND(hidden=16, k=8)
+    s = torch.randn(5, agv.OBS_DIM)
+    with torch.no_grad():
+        gap = rnd.f_hat(s) - rnd.f(s)
+        by_hand = torch.tensor([sum(float(x) ** 2 for x in row) for row in gap])   # over k = 8
+        torch.testing.assert_close(rnd.r_i(s), by_hand)
+
+
+def test_normalised_observations_lie_in_minus_5_to_5(tmp_path):
+    norm = agv.RunningMeanStd(3)
+    norm.update(np.random.default_rng(0).normal(size=(1000, 3)))
+    out = norm.normalise(np.array([[100.0, -100.0, 0.5]]))
+    assert out[0, 0] == 5.0 and out[0, 1] == -5.0 and abs(out[0, 2] - 0.5) < 0.1
+    record = next(agv.train(tiny_config(tmp_path)))   # what the policy saw in line 5
+    assert np.abs(record["s_hat"]).max() <= 5.0 and (np.abs(record["s_hat"]) == 5.0).any()
 
 
 def test_normaliser_matches_numpy():
@@ -943,6 +1001,31 @@ def test_metrics_diagnose_the_policy_and_the_reward_scales(tmp_path):
     assert all(math.isnan(r["r_i_scale"]) and r["r_i_hat_max"] == 0 for r in ppo)
 
 
+def test_metrics_and_the_progress_line_average_the_last_100_finished_episodes(tmp_path,
+                                                                             monkeypatch):
+    short = agv.Scene("short", 10.0, (-2.5, -2.5), ((2.5, 2.5),), (), 8, 10.0)   # 8 decisions
+    monkeypatch.setitem(agv.SCENES, "short", short)
+    seen, rows, real = [], [], agv.train
+
+    def keep_episodes(*args):   # every finished episode, in order
+        for record in real(*args):
+            seen.extend(record["episodes"])
+            yield record
+    monkeypatch.setattr(agv, "train", keep_episodes)
+    real_log = agv.RunFiles.log
+    monkeypatch.setattr(agv.RunFiles, "log", lambda self, record: (
+        real_log(self, record), rows.append((len(seen), self.rows[-1]))))
+    agv.run(tiny_config(tmp_path, scene="short", total_timesteps=64 + 12 * 128), quiet=True)
+    assert rows[-1][0] > 150   # more episodes than the window
+    for n, row in rows:
+        last = seen[max(0, n - 100):n]
+        assert row["episodes"] == len(last) == min(n, 100)
+        assert row["return_mean"] == pytest.approx(np.mean([e[0] for e in last]))
+        assert row["success_rate"] == pytest.approx(np.mean([e[2] for e in last]))
+    assert "last 100 episodes: return" in agv.progress_line(rows[-1][1], 10_000)
+    assert "last   3 episodes" in agv.progress_line(rows[-1][1] | dict(episodes=3), 10_000)
+
+
 @slow
 def test_short_training_beats_a_random_policy(tmp_path, monkeypatch):
     # A small open room: the target is 7 m away in a straight line, MaxStep 200.
@@ -1125,6 +1208,16 @@ def test_flags_take_the_type_of_their_default():
         render: bool = dataclasses.field(default=False, metadata={"help": "draw", "group": "g"})
     (field,) = dataclasses.fields(WithSwitch)
     assert agv.flag_options(field)["action"] is agv.argparse.BooleanOptionalAction
+
+
+def test_eval_says_it_runs_the_deterministic_policy_on_one_thread(finished_run, capsys,
+                                                                 monkeypatch):
+    threads = []
+    monkeypatch.setattr(agv.torch, "set_num_threads", lambda n: threads.append(n))
+    assert agv.main(["--eval", str(finished_run / "model.pt"), "--episodes", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "the deterministic policy (the mean action): success rate" in out
+    assert "over 2 episodes" in out and threads == [1]
 
 
 def test_episode_gif_has_a_frame_per_stride_of_each_episode(finished_run, tmp_path, monkeypatch):
@@ -1500,7 +1593,8 @@ def test_compare_trains_both_algorithms_then_reuses_them(tmp_path, monkeypatch, 
 
 
 @slow
-def test_a_study_of_one_scene_keeps_its_table_apart_and_leaves_the_readme(tmp_path, monkeypatch):
+def test_a_study_of_one_scene_keeps_its_table_apart_and_leaves_the_readme(tmp_path, monkeypatch,
+                                                                           capsys):
     monkeypatch.chdir(tmp_path)
     (tmp_path / "README.md").write_text("<!-- results:start -->\nold\n<!-- results:end -->\n")
     given = {**TINY, "total_timesteps": 64 + 128, "scene": "simple_static"}
@@ -1508,6 +1602,13 @@ def test_a_study_of_one_scene_keeps_its_table_apart_and_leaves_the_readme(tmp_pa
     tag = agv.study_tag(agv.Config(**given)) + "__1seeds__simple_static"
     assert (tmp_path / "figures" / f"results{tag}.md").read_text().startswith("| scene |")
     assert "old" in (tmp_path / "README.md").read_text()
+    out = capsys.readouterr().out   # where it stands, before the table: a line per run
+    lines = out.splitlines()
+    table = lines.index(next(line for line in lines if line.startswith("| scene |")))
+    done = [line for line in lines[:table] if line.startswith("[")]
+    assert [line[:9] for line in done] == ["[1/2 done", "[2/2 done"] and "ETA" in done[-1]
+    assert all("simple_static" in line and "seed 1" in line for line in done)
+    assert "2 runs, 0 of them done before" in out and "nan" not in out.lower()
 
 
 @slow
@@ -1522,9 +1623,16 @@ def test_training_snapshots_trajectories_and_novelty_map(tmp_path, monkeypatch):
     assert r_i.shape == (20, 20) and scene == room
     np.testing.assert_array_equal(r_i, agv.novelty(os.path.join(out, "model.pt"), grid=20)[2])
     assert np.isnan(r_i).any() and (r_i[~np.isnan(r_i)] > 0).all()   # NaN inside the shelf
-    agv.plot_training_trajectories({"rnd_ppo": out}, str(tmp_path / "t.png"), episodes=2)
+    agv.plot_training_trajectories([("rnd_ppo", out)], str(tmp_path / "t.png"), episodes=2)
+    figures, real_save = [], agv.save_figure
+    monkeypatch.setattr(agv, "save_figure", lambda fig, *a, **k: (figures.append(fig),
+                                                                  real_save(fig, *a, **k)))
     agv.plot_novelty_maps(out, str(tmp_path / "n.png"))
     assert (tmp_path / "t.png").stat().st_size > 0 and (tmp_path / "n.png").stat().st_size > 0
+    images = [im for ax in figures[0].axes for im in ax.get_images()]   # one per panel
+    assert len(images) == 4 and len({id(im.norm) for im in images}) == 1   # one shared scale
+    assert isinstance(images[0].norm, agv.pyplot().matplotlib.colors.LogNorm)
+    assert images[0].norm.vmax == max(np.nanmax(im.get_array()) for im in images)
 
 
 # =============================================================================================
