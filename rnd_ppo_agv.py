@@ -1298,7 +1298,7 @@ class RunFiles:
                  f"is at step {self.step0:,}, a step that {self.metrics} never logged: it is "
                  "not this directory's run"),
                 (self.step0 >= self.cfg.total_timesteps, f"is at step {self.step0:,}, at or "
-                 f"past total_timesteps {self.cfg.total_timesteps:,}; give a larger one"),
+                 f"past total_timesteps {self.cfg.total_timesteps:,}; give a larger --total-timesteps"),
                 (ahead > self.step0, f"is at step {self.step0:,}, but its run went on to step "
                  f"{ahead:,} ({model}): resuming would drop what came after; copy it into a "
                  "new directory to branch off there")):
