@@ -1094,7 +1094,8 @@ def reachable_cells(scene, res=0.1):
     x, z = np.meshgrid(c, c, indexing="ij")
     free = np.ones_like(x, dtype=bool)
     for x0, z0, x1, z1 in scene.boxes:
-        dx, dz = np.maximum(np.maximum(x0 - x, 0), x - x1), np.maximum(np.maximum(z0 - z, 0), z - z1)
+        dx = np.maximum(np.maximum(x0 - x, 0), x - x1)
+        dz = np.maximum(np.maximum(z0 - z, 0), z - z1)
         free &= np.hypot(dx, dz) > AGV_RADIUS + CONTACT_SKIN
     reach = np.zeros_like(free)
     reach[tuple(np.minimum(((np.array(scene.start) + h) / res).astype(int), len(c) - 1))] = True
@@ -1253,7 +1254,8 @@ class RunFiles:
         write_atomic(config, lambda f: f.write(json.dumps(dataclasses.asdict(self.cfg),
                                                           indent=2).encode()))
         if ckpt is not None:
-            self.wall0, self.rows = ckpt["wall_s"], [r for r in held if r["global_step"] <= self.step0]
+            self.wall0 = ckpt["wall_s"]
+            self.rows = [r for r in held if r["global_step"] <= self.step0]
             self.episodes.extend(map(tuple, ckpt["episodes"]))
             if ckpt["config"]["total_timesteps"] != self.cfg.total_timesteps:
                 self.new_length(ckpt["config"]["total_timesteps"])
@@ -1298,7 +1300,8 @@ class RunFiles:
                  f"is at step {self.step0:,}, a step that {self.metrics} never logged: it is "
                  "not this directory's run"),
                 (self.step0 >= self.cfg.total_timesteps, f"is at step {self.step0:,}, at or "
-                 f"past total_timesteps {self.cfg.total_timesteps:,}; give a larger --total-timesteps"),
+                 f"past total_timesteps {self.cfg.total_timesteps:,}; give a larger "
+                 "--total-timesteps"),
                 (ahead > self.step0, f"is at step {self.step0:,}, but its run went on to step "
                  f"{ahead:,} ({model}): resuming would drop what came after; copy it into a "
                  "new directory to branch off there")):
@@ -1331,7 +1334,8 @@ class RunFiles:
                    sps=(global_step - self.step0) / elapsed, return_mean=mean(0),
                    ep_len_mean=mean(1), success_rate=mean(2), episodes=len(ep),
                    **metrics_of(record, self.cfg), **{   # a dynamic scene's targets one by one
-                       col: mean(2, ep[:, 3] == k) for k, col in enumerate(self.columns[len(METRICS):])})
+                       col: mean(2, ep[:, 3] == k)
+                       for k, col in enumerate(self.columns[len(METRICS):])})
         before, self.step = self.step, global_step
         self.rows.append(row)
         try:
@@ -1725,11 +1729,12 @@ def curve_axes(title, legend_rows=1):
     """The two panels of every learning-curve figure (Figs. 3, 4, 7, 8): return with the 4.8
     line, and episode length from 0; its legend goes below them, the same in every figure."""
     fig, (ax_r, ax_l) = pyplot().subplots(1, 2, figsize=(10, 3.9))
-    fig.subplots_adjust(left=0.07, right=0.985, bottom=0.22 + 0.04 * legend_rows, top=0.87,
+    fig.subplots_adjust(left=0.07, right=0.985, bottom=0.18 + 0.05 * legend_rows, top=0.87,
                         wspace=0.22)
     ax_r.axhline(SOLVED_RETURN, color="0.5", ls=":", lw=1,
                  label=f"return {SOLVED_RETURN}: the paper's 'solved'")
-    for ax, label in ((ax_r, "environment cumulative reward"), (ax_l, "episode length (decisions)")):
+    for ax, label in ((ax_r, "environment cumulative reward"),
+                      (ax_l, "episode length (decisions)")):
         ax.set(xlabel="steps (decisions)", ylabel=label)
         ax.xaxis.set_major_formatter(lambda x, _: f"{x / 1e3:g}k")
         ax.grid(alpha=0.3)
@@ -2040,7 +2045,8 @@ def run_status(cfg):
         return "new"
     if not same or not os.path.exists(model):
         return "new"
-    rows, step = read_metrics(os.path.join(out, "metrics.csv")), load_checkpoint(model)["global_step"]
+    rows = read_metrics(os.path.join(out, "metrics.csv"))
+    step = load_checkpoint(model)["global_step"]
     return "done" if step >= cfg.total_timesteps and rows and rows[-1]["global_step"] == step \
         else "partial"
 
@@ -2175,7 +2181,8 @@ def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
         if not scene.startswith("simple"):   # the scenes where the way is long
             shown = []
             for algo, cs in by_algo.items():
-                kinds = {bool(solved_at(m)): run_dir(c) for c, m in zip(cs[::-1], metrics[algo][::-1])}
+                kinds = {bool(solved_at(m)): run_dir(c)   # the first seed of each kind
+                         for c, m in zip(cs[::-1], metrics[algo][::-1])}
                 shown += [(algo, kinds[k]) for k in (True, False) if k in kinds]
             plot_training_trajectories(shown, os.path.join(fig_dir, f"{name}_trajectories.png"))
             plot_novelty_maps(run_dir(by_algo["rnd_ppo"][0]),
@@ -2204,7 +2211,8 @@ def mean_of(values):
 def wilson(k, n, z=1.96):
     """The 95 % Wilson score interval of a success rate k/n: (low, high)."""
     p, d = k / n, 1 + z ** 2 / n
-    centre, half = (p + z ** 2 / (2 * n)) / d, z * math.sqrt(p * (1 - p) / n + z ** 2 / (4 * n ** 2)) / d
+    centre = (p + z ** 2 / (2 * n)) / d
+    half = z * math.sqrt(p * (1 - p) / n + z ** 2 / (4 * n ** 2)) / d
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
@@ -2345,7 +2353,8 @@ def benchmark(cfg, train_steps=51_200):
     for n in (n for n in (16, 32, 64) if steps % n == 0):
         row = [timed_run(dataclasses.replace(for_algo(cfg, algo), num_envs=n, num_steps=steps // n),
                          timed=False)[0] for algo in ("rnd_ppo", "ppo")]
-        print(f"  {n:3d} envs x {steps // n:3d} decisions: rnd_ppo {row[0]:8,.0f}, ppo {row[1]:8,.0f}")
+        print(f"  {n:3d} envs x {steps // n:3d} decisions: rnd_ppo {row[0]:8,.0f}, "
+              f"ppo {row[1]:8,.0f}")
 
 
 # =============================================================================================

@@ -1242,6 +1242,41 @@ def test_episode_gif_has_a_frame_per_stride_of_each_episode(finished_run, tmp_pa
     assert all(f["r_i"] is not None and f["r_i"] >= 0 for ep in recorded for f in ep)
 
 
+def test_one_record_per_iteration_holds_what_metrics_and_explain_print(tmp_path, monkeypatch):
+    """The one hand-off between train() and the rest: a record per iteration. metrics.csv's
+    row is computed from it, --explain prints from it, and its numbers are train()'s own."""
+    records, real = [], agv.train
+
+    def keep(*args):
+        for record in real(*args):
+            records.append(record)
+            yield record
+    monkeypatch.setattr(agv, "train", keep)
+    cfg = tiny_config(tmp_path, total_timesteps=64 + 128)
+    agv.run(cfg, quiet=True)
+    (record,), (row,) = records, agv.read_metrics(tmp_path / "metrics.csv")
+    T, N = cfg.num_steps, cfg.num_envs
+    assert record["global_step"] == row["global_step"] == 64 + 128
+    assert record["s_hat"].shape == record["s_next"].shape == (T, N, agv.OBS_DIM)
+    assert record["adv"].shape == (T, N) and record["ret"].shape == (T, N, 2)
+    for name, value in agv.metrics_of(record, cfg).items():   # the row is the record's
+        assert row[name] == pytest.approx(float(f"{value:.6g}"), nan_ok=True), name
+    # train()'s own numbers: line 15's parts and line 16's advantages, head by head
+    r_i_hat = record["r_i"] / record["state"]["r_i_norm"].scale
+    np.testing.assert_allclose(record["r_i_hat"], r_i_hat, rtol=1e-6)
+    v, v_next, done = record["v"], record["v_next"], record["done"]
+    adv_e, _ = agv.gae(record["r_e_hat"], v[..., 0], v_next[..., 0], record["terminated"], done,
+                       cfg.gamma, cfg.gae_lambda)
+    adv_i, _ = agv.gae(cfg.beta * r_i_hat, v[..., 1], v_next[..., 1], np.zeros_like(done), done,
+                       cfg.gamma_i, cfg.gae_lambda)
+    np.testing.assert_allclose(record["adv"], adv_e + adv_i, rtol=1e-5, atol=1e-6)
+    assert [len(epoch) for epoch in record["updates"]] == [T * N // cfg.batch_size] * cfg.epochs
+    text = "\n".join(line for _, _, lines in agv.explain_lines(record, cfg, cfg.total_timesteps)
+                     for line in lines)   # what --explain prints
+    assert agv.stats(record["r_i"]) in text and agv.stats(record["adv"]) in text
+    assert f"policy loss {record['updates'][-1][-1]['policy_loss'].item():+.4f}" in text
+
+
 @pytest.mark.parametrize("algo", ["rnd_ppo", "ppo"])
 def test_explain_prints_each_pseudocode_line_in_order_and_writes_nothing(algo, tmp_path,
                                                                          monkeypatch, capsys):
@@ -1808,7 +1843,8 @@ def test_a_damaged_metrics_csv_is_named_and_overwrite_still_starts_again(finishe
     (run / "metrics.csv").mkdir()   # not a file: refused before config.json is written again
     config = (run / "config.json").read_bytes()
     assert agv.main(argv + ["--overwrite"]) == 1
-    assert "is not a file" in one_error_line(capsys) and (run / "config.json").read_bytes() == config
+    assert "is not a file" in one_error_line(capsys)
+    assert (run / "config.json").read_bytes() == config
 
 
 @pytest.mark.parametrize("bad", [dict(scene=[1, 2]), dict(config=3), dict(global_step="5"),
