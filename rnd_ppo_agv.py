@@ -11,7 +11,7 @@ Read from the top to the end of train(); each part is the paper's, in its order:
   Section III     RunningMeanStd and RewardNormaliser, ActorCritic (pi_theta, V), RND (f, f_hat,
                   Eq. 3's r_i), gae (Eq. 4 generalised), ppo_loss (Eqs. 5-6), total_loss
   Algorithm 1     collect (line 5), train_predictor (lines 7-12), ppo_update (lines 17-20) and
-                  train(): lines 1-20 of the pseudocode, each block marked "Line k"
+                  train(): lines 1-21 of the pseudocode, each block marked "Line k"
 What follows train() serves other purposes, each part pointed to where it is used:
   Speed           the same numbers, faster: a flat-vector Adam, the numpy policy, ...
   Input checks    validate(), the scene checks and the flood fill that finds unreachable targets
@@ -106,12 +106,12 @@ class Config:
     std_max: float = _setting(None, "cap on the policy's std, 0: none", RESEARCH)
     bound_coef: float = _setting(0.5, "weight of a penalty on the policy's mean outside "
                                  "[-1, 1]", RESEARCH)
-    r_i_window: int = _setting(10240, "line 13's statistics over about the last N returns; "
+    r_i_window: int = _setting(10240, "line 13's statistics over about this many returns; "
                                "0: all", RESEARCH)
-    norm_r_e: bool = _setting(False, "line 14 as the paper writes it: r_e divided by its "
-                              "return's std", RESEARCH)
+    norm_r_e: bool = _setting(False, "line 14: normalise r_e, as r_i (by its return's std)",
+                              RESEARCH)
     adv_norm: bool = _setting(False, "normalise each minibatch's advantages", RESEARCH)
-    lr_decay: bool = _setting(False, "decay the step size linearly to 0", RESEARCH)
+    lr_decay: bool = _setting(False, "decay the policy's step size linearly to 0", RESEARCH)
     rnd_input: str = _setting("all", "what f and f_hat see: all, or position", RESEARCH)
     rnd_target_scale: float = _setting(1.0, "weight of the target's x, z in what f and f_hat "
                                        "see: above 1, novel means new with this target",
@@ -300,7 +300,7 @@ class AGVArena:
     def __init__(self, scene, num_envs=1, seed=None):
         if int(num_envs) != num_envs or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
-        self.scene = check_scene(get_scene(scene))   # after train(), as is the flood fill
+        self.scene = check_scene(get_scene(scene))   # check_scene, the flood fill: after train()
         warn_if_unreachable(self.scene)
         self.num_envs = n = int(num_envs)
         self.shelves = np.array(self.scene.shelves, dtype=np.float64).reshape(-1, 4)
@@ -458,8 +458,8 @@ OBS_CLIP = 5.0   # normalised observations are clipped to [-5, 5], as in the RND
 
 class RunningMeanStd:
     """Running mean and variance of a stream of arrays (Chan et al.'s parallel update). With a
-    finite `window` the count stops growing there, so each update weighs as much as a 1/window
-    share of the past: the statistics follow about the last `window` values."""
+    finite `window` the count stops growing there, so an update of n values weighs
+    n / (window + n) against the past: the statistics follow about the last `window` values."""
 
     def __init__(self, shape=(), window=math.inf):
         self.mean, self.var, self.count, self._std = np.zeros(shape), np.ones(shape), 1e-4, None
@@ -618,8 +618,9 @@ def gae(r, v, v_next, terminated, done, gamma, lam):
     of an episode that ended at t; terminated, done (T, N) booleans (done = terminated or
     truncated). A terminated episode has no future (no bootstrap); a truncated one was cut
     by MaxStep, so its future is bootstrapped from V(final obs). The recursion stops at any end.
-    Eq. (4) of the paper (its discount is called beta there) is the lam = 1 case:
-    A_t = sum_{t' >= t} gamma^(t'-t) r_t' - V(s_t), bootstrapped at the horizon.
+    Eq. (4) of the paper (its discount is called beta there, its sum starts at t' > t; the
+    usual one, here, at t' = t) is the lam = 1 case: A_t = sum_{t' >= t} gamma^(t'-t) r_t' -
+    V(s_t), bootstrapped at the horizon.
     """
     delta = r + gamma * v_next * (1.0 - terminated) - v   # the TD errors, for all t at once
     carry = gamma * lam * (1.0 - done)   # how much of A_t+1 flows back into A_t: 0 at an end
@@ -661,27 +662,34 @@ def total_loss(agent, mb, cfg):
 
 
 # =============================================================================================
-# Algorithm 1 -- RND-PPO (and the PPO baseline: the same loop with beta = 0, no predictor)
+# Algorithm 1 -- RND-PPO (and the PPO baseline: the same loop with beta = 0, no predictor,
+# one value head and its own gamma and std cap, ALGO_DEFAULTS)
 # =============================================================================================
-# The paper's pseudocode, in our words:
-#   Input: E epochs, minibatch size B, M iterations, N_pre predictor steps
-#   1-3    initialise the policy and critic theta, RND's target phi and predictor phi_hat
+# The paper's pseudocode (21 numbered lines), in our words, and where we do otherwise:
+#   1      inputs: E epochs, minibatch size B, M iterations, N_pre predictor steps, and the
+#          paper's N, decisions per iteration: our T (num_steps), in each of num_envs arenas
+#   2-3    initialise the policy and critic theta, RND's target phi and predictor phi_hat
 #   4      for m = 1 to M:
 #   5        collect T_m = {s_t, s_t+1, a_t, r_e_t} by running pi_theta
 #   6        update the observation normalisation parameters with T_m
-#   7-12     for N_pre steps: compute r_i = ||f_hat(s_t+1) - f(s_t+1)||^2 (Eq. 3) and
-#            take an Adam step of phi_hat on the mean of r_i over a minibatch
-#   13-14    normalise r_i and r_e
-#   15       total reward r = alpha r_e_hat + beta r_i_hat
-#   16       advantages A_t with the value V
+#   7-12     for N_pre steps: r_i = ||f_hat(s_t+1) - f(s_t+1)||^2 (Eq. 3), Adam on phi_hat
+#            (line 11). Ours: r_i once, on every s_t+1 of T_m (lines 8-9's samples are
+#            T_m's), then N_pre Adam steps on minibatches of B
+#   13-14    normalise r_i and r_e (ours: r_e only with --norm-r-e; README: How a run fails)
+#   15       total reward r = alpha r_e_hat + beta r_i_hat (ours, with two value heads: the
+#            sum is taken over the two parts' advantages on line 16, and r itself is unused)
+#   16       advantages A_t with the value V (GAE; Eq. (4) is its lambda = 1 case)
 #   17-20    for E epochs, for each minibatch of B: maximise L(theta) of Eq. (6) with Adam
+#            (line 19). Ours: minibatches of transitions, each epoch all of them, and the loss
+#            adds the critic's error, an entropy bonus and a bounds penalty (total_loss)
+#   21     end for
 
 EPISODE_WINDOW = 100      # metrics average the last 100 finished episodes
-SOLVED_RETURN = 4.8       # the paper's mark: 5 - length/MaxStep, the target reached nearly always
+SOLVED_RETURN = 4.8       # where the paper's curves end: 5 - (length - 1) / MaxStep, nearly always
 
 
 def make_networks(cfg, device="cpu"):
-    """Lines 1-3: the actor-critic (theta) and RND's f (phi) and f_hat (phi_hat), seeded."""
+    """Lines 2-3: the actor-critic (theta) and RND's f (phi) and f_hat (phi_hat), seeded."""
     torch.manual_seed(cfg.seed)
     return (ActorCritic(cfg.hidden, cfg.layers, cfg.std_max, value_heads(cfg)).to(device),
             RND(cfg.rnd_hidden, cfg.rnd_k, cfg.rnd_input, cfg.rnd_target_scale).to(device))
@@ -763,7 +771,7 @@ def train_predictor(rnd, rnd_opt, s_next_hat, n_pre, batch_size, rng):
 def ppo_update(agent, opt, data, cfg, rng):
     """Lines 17-20: E epochs over T_m, each shuffled and cut into minibatches of B, an Adam step
     on line 19's loss for each. Returns, per epoch, what each minibatch's step saw: its loss
-    terms and the log-ratio of Eq. (5), detached."""
+    terms, its log pi(a|s) and the old one (Eq. (5)'s ratio is their exp difference), detached."""
     epochs, n = [], len(data["s_hat"])
     for _ in range(cfg.epochs):
         # T_m shuffled once per epoch, then cut into minibatches of B: slices of the
@@ -785,7 +793,8 @@ def ppo_update(agent, opt, data, cfg, rng):
 def train(cfg, start=None):
     """Algorithm 1: trains cfg.algo on cfg.scene, and yields a record of each iteration (the
     values its lines produced, and `state`, what a checkpoint holds). `start` is a checkpoint
-    to go on from. It writes nothing: run() keeps the records in files, and checks cfg first.
+    to go on from. It writes and checks nothing: run() validates cfg first and keeps the
+    records in files.
 
         for record in train(Config(total_timesteps=20_000)):
             print(record["global_step"], record["r_i"].mean())
@@ -800,9 +809,10 @@ def train(cfg, start=None):
     arena = AGVArena(scene_from_dict(start["scene"]) if start else cfg.scene, N, seed=cfg.seed)
     obs, _ = arena.reset()
 
-    # Lines 1-3: initialise theta (policy and critic), phi (f, fixed) and phi_hat (f_hat)
+    # Lines 1-3: cfg holds the inputs; initialise theta (policy and critic), phi (f, fixed)
+    # and phi_hat (f_hat)
     agent, rnd = make_networks(cfg, device)
-    opt = Adam(agent.parameters(), lr=cfg.lr, eps=1e-5)   # Adam: torch's, faster (after train())
+    opt = Adam(agent.parameters(), lr=cfg.lr, eps=1e-5)   # torch.optim.Adam's steps: after train()
     rnd_opt = Adam(rnd.f_hat.parameters(), lr=cfg.rnd_lr)
     obs_norm = RunningMeanStd(OBS_DIM)
     r_e_norm = RewardNormaliser(N, gamma)
@@ -817,7 +827,7 @@ def train(cfg, start=None):
             obs_norm.update(arena.step(rng.uniform(-1, 1, (N, 2)))[0])
         obs, _ = arena.reset()
 
-    # Line 4: for m = 1 to M, M = total_timesteps / (num_envs x num_steps) iterations
+    # Line 4: for m = 1 to M, M = (total_timesteps - warm-up) / (num_envs x num_steps)
     while global_step < cfg.total_timesteps:
         lr = opt.lr = learning_rate(cfg, global_step)
         # Line 5: collect T_m = {s_t, s_t+1, a_t, r_e_t} by running pi_theta for T decisions
@@ -2375,8 +2385,8 @@ def explain_lines(record, cfg, total):
     std = np.sqrt(obs_norm.var)
     rnd_on, T, N = cfg.algo == "rnd_ppo", cfg.num_steps, cfg.num_envs
     a, r_e, v = record["a"], record["r_e"], record["v"]
-    yield "Lines 1-3", "initialise the policy and critic theta, RND's target phi and predictor " \
-        "phi_hat", [
+    yield "Lines 1-3", "the inputs (Config); initialise the policy and critic theta, RND's " \
+        "target phi and predictor phi_hat", [
             f"theta: actor {size(agent.actor)} and a log-std per force (std " + (
                 f"capped at {math.exp(agent.log_std_max):g})," if agent.log_std_max < math.inf
                 else "not capped),"),
