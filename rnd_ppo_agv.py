@@ -1360,7 +1360,8 @@ class RunFiles:
             if before < pct / 100 * total <= global_step:
                 self.save(snapshot_path(self.out, pct))
         if self.terminal or not self.quiet and (len(self.rows) % 2 == 0 or global_step >= total):
-            print(("\r" if self.terminal else "") + progress_line(row, total),
+            print(("\r" if self.terminal else "") + progress_line(row, total) + (
+                      "\033[K" if self.terminal else ""),   # the rest of a longer line cleared
                   end="" if self.terminal and global_step < total else "\n", flush=True)
 
     def checkpoint(self, state, global_step, wall_s):
@@ -1962,6 +1963,9 @@ def plot_novelty_maps(out, path):
             for patch in ax.patches[:4]:
                 patch.set_alpha(0.3)
             ax.set_title(f"after {pct} % of training, target {target}", fontsize=9)
+            if pct != SNAPSHOTS[0]:
+                ax.set_ylabel("")
+    fig.subplots_adjust(left=0.05, right=0.9, bottom=0.06, top=0.9, wspace=0.12, hspace=0.3)
     fig.colorbar(im, ax=axes, fraction=0.02, label="r_i (log scale, shared by all panels)")
     fig.suptitle(f"RND novelty r_i (Eq. 3) of the AGV at rest at each point, with a target in "
                  f"its observation; {os.path.basename(out)}", fontsize=10)
@@ -1993,7 +1997,7 @@ def plot_training_trajectories(outs, path, episodes=6):
         for ax, pct in zip(row, SNAPSHOTS + (100,)):
             result = evaluate(snapshot_path(out, pct), episodes)
             draw_paths(ax, result)
-            ax.set_title(f"{algo}, seed {result['seed']}, {pct} % of training: "
+            ax.set_title(f"{algo}, seed {result['seed']}, {pct} % trained: "
                          f"{result['success'].sum()} of {episodes} reach", fontsize=9)
     fig.suptitle("deterministic policy (the mean action); green: reached the target, purple: "
                  "truncated at MaxStep", fontsize=10)
@@ -2189,11 +2193,12 @@ def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
         plot_study_curves(metrics, os.path.join(fig_dir, f"{name}_curves.png"),
                           f"{name}: {seeds} seeds, {cfg.total_timesteps:,} steps each")
         if not scene.startswith("simple"):   # the scenes where the way is long
-            shown = []
-            for algo, cs in by_algo.items():
-                kinds = {bool(solved_at(m)): run_dir(c)   # the first seed of each kind
-                         for c, m in zip(cs[::-1], metrics[algo][::-1])}
-                shown += [(algo, kinds[k]) for k in (True, False) if k in kinds]
+            shown = []   # per algorithm, the solved seed whose mean action does best, and
+            for algo, cs in by_algo.items():   # the first one that did not reach 4.8
+                solved = [run_dir(c) for c, m in zip(cs, metrics[algo]) if solved_at(m)]
+                failed = [run_dir(c) for c, m in zip(cs, metrics[algo]) if not solved_at(m)]
+                shown += [(algo, max(solved, key=evaluation))] if solved else []
+                shown += [(algo, failed[0])] if failed else []
             plot_training_trajectories(shown, os.path.join(fig_dir, f"{name}_trajectories.png"))
             plot_novelty_maps(run_dir(by_algo["rnd_ppo"][0]),
                               os.path.join(fig_dir, f"{name}_novelty.png"))
