@@ -1026,6 +1026,46 @@ def test_metrics_and_the_progress_line_average_the_last_100_finished_episodes(tm
     assert "last   3 episodes" in agv.progress_line(rows[-1][1] | dict(episodes=3), 10_000)
 
 
+def test_a_dynamic_scene_s_metrics_give_each_target_spot_s_success(tmp_path, monkeypatch):
+    two = agv.Scene("two", 10.0, (0.0, 0.0), ((1.2, 0.0), (-4.0, 4.0)), (), 12, 10.0)
+    monkeypatch.setitem(agv.SCENES, "two", two)   # one spot a push away, one far
+    seen, real = [], agv.train
+
+    def keep_episodes(*args):
+        for record in real(*args):
+            seen.extend(record["episodes"])
+            yield record
+    monkeypatch.setattr(agv, "train", keep_episodes)
+    agv.run(tiny_config(tmp_path, scene="two", total_timesteps=64 + 6 * 128), quiet=True)
+    row = agv.read_metrics(tmp_path / "metrics.csv")[-1]
+    last = seen[-100:]
+    for k in (0, 1):   # the success rate of the episodes whose target was spot k
+        reached = [e[2] for e in last if e[3] == k]
+        assert reached and row[f"success_spot{k}"] == pytest.approx(np.mean(reached))
+    assert row["success_spot0"] > row["success_spot1"]
+    spots = np.array(two.targets)   # the spot an episode names is the one it was driving to
+    arena = agv.AGVArena(two, 8, seed=3)
+    arena.reset()
+    for _ in range(two.max_steps):   # standing still: every episode truncated at once
+        obs, _, _, _, info = arena.step(np.zeros((8, 2)))
+    done = info["_episode"]
+    assert done.all() and np.allclose(spots[info["episode"]["spot"]], info["final_obs"][:, [3, 5]])
+    assert "success_spot0" not in agv.read_metrics(agv.run(
+        tiny_config(tmp_path / "static"), quiet=True) + "/metrics.csv")[-1]
+
+
+def test_rnd_target_scale_weights_only_the_target_s_coordinates_in_rnd_s_input():
+    s = torch.randn(4, agv.OBS_DIM)
+    for inputs, target_cols in (("all", [3, 5]), ("position", [2, 3])):
+        plain, scaled = agv.RND(8, 4, inputs), agv.RND(8, 4, inputs, target_scale=5.0)
+        ratio = scaled.seen(s) / plain.seen(s)
+        expected = torch.ones(ratio.shape[1])
+        expected[target_cols] = 5.0
+        torch.testing.assert_close(ratio, expected.expand_as(ratio))
+    cfg = agv.Config(rnd_target_scale=5.0, rnd_hidden=8, rnd_k=4)
+    assert agv.make_networks(cfg)[1].seen(s)[0, 3] == 5 * s[0, 3]   # the setting reaches RND
+
+
 @slow
 def test_short_training_beats_a_random_policy(tmp_path, monkeypatch):
     # A small open room: the target is 7 m away in a straight line, MaxStep 200.
