@@ -180,7 +180,7 @@ def test_full_force_reaches_top_speed_and_actions_are_clipped():
     for _ in range(100):  # 10 s at full force along +x
         a.step([[1.0, 0.0]])
         b.step([[7.0, 0.0]])  # clipped to 1.0
-    assert a.velocities[0, 0] == pytest.approx(agv.TOP_SPEED, rel=1e-3)
+    assert a.velocities[0, 0] == pytest.approx(4.0, rel=1e-3)   # 4 m/s, the README's
     assert abs(a.velocities[0, 1]) < 1e-12
     np.testing.assert_array_equal(a.positions, b.positions)
 
@@ -343,6 +343,12 @@ def test_sensors_turn_with_the_heading():
     x = arena.positions[0, 0]
     ray0 = obs[0, 8:12]                                          # ray 0 now points along +x
     np.testing.assert_allclose(ray0, [1, 0, 0, (10 - x) / 20], rtol=1e-5)
+    for push, turns in ((0.1, True), (0.02, False)):   # 0.05 m/s: slower keeps the heading
+        arena.reset()
+        arena.step([[0.0, -push]])
+        speed = abs(arena.velocities[0, 1])
+        assert (speed > 0.05) == turns and (0.06 < speed < 0.2 or speed < 0.04)
+        assert arena.headings[0] == pytest.approx(-math.pi / 2 if turns else math.pi / 2)
 
 
 def reference_space(scene, target):
@@ -970,6 +976,35 @@ def test_a_late_goal_reward_is_blown_up_by_line_14_s_normaliser_so_r_e_stays_raw
     assert not agv.Config.norm_r_e   # so by default line 15 gets r_e as Eq. (2) gives it (next)
 
 
+def test_random_decisions_warm_up_the_observation_statistics_and_count_as_steps(tmp_path):
+    cfg = tiny_config(tmp_path, warmup_steps=100)   # 100 over 4 envs: 25 random decisions each
+    record = next(agv.train(cfg))
+    t_m = cfg.num_envs * cfg.num_steps
+    assert record["global_step"] == 100 + t_m
+    assert record["state"]["obs_norm"].count == pytest.approx(1e-4 + 100 + t_m)   # line 6 too
+
+
+def test_lines_7_to_12_take_r_i_on_s_t_plus_1_then_n_pre_predictor_steps(tmp_path):
+    record = next(agv.train(tiny_config(tmp_path, n_pre=0)))   # f_hat as r_i saw it
+    state = record["state"]
+    with torch.no_grad():
+        on_next = state["rnd"].r_i(torch.as_tensor(state["obs_norm"].normalise(record["s_next"])))
+    np.testing.assert_allclose(record["r_i"], on_next.numpy(), rtol=1e-5)
+    for n_pre in (1, 3):
+        record = next(agv.train(tiny_config(tmp_path, n_pre=n_pre)))
+        assert record["state"]["rnd_opt"].steps == len(record["rnd_losses"]) == n_pre
+
+
+def test_line_15_weighs_r_e_hat_by_alpha_and_r_i_hat_by_beta_and_line_16_uses_it(tmp_path):
+    cfg = tiny_config(tmp_path, value_heads=1, alpha=0.5, beta=3.0, norm_r_e=True)
+    record = next(agv.train(cfg))
+    np.testing.assert_allclose(record["r"], 0.5 * record["r_e_hat"] + 3.0 * record["r_i_hat"])
+    v, v_next = record["v"][..., 0], record["v_next"][..., 0]
+    adv, _ = agv.gae(record["r"], v, v_next, record["terminated"], record["done"], cfg.gamma,
+                     cfg.gae_lambda)   # one critic: line 16 on line 15's r
+    np.testing.assert_allclose(record["adv"], adv)
+
+
 def test_r_e_reaches_line_15_raw_unless_norm_r_e(tmp_path):
     for norm in (False, True):
         out = agv.run(tiny_config(tmp_path / str(norm), norm_r_e=norm), quiet=True)
@@ -1301,6 +1336,9 @@ def test_one_record_per_iteration_holds_what_metrics_and_explain_print(tmp_path,
     assert record["adv"].shape == (T, N) and record["ret"].shape == (T, N, 2)
     for name, value in agv.metrics_of(record, cfg).items():   # the row is the record's
         assert row[name] == pytest.approx(float(f"{value:.6g}"), nan_ok=True), name
+    kls = [((s["logp"] - s["logp_old"]).exp() - 1 - (s["logp"] - s["logp_old"])).mean().item()
+           for s in record["updates"][-1]]   # k3 of joschu.net/blog/kl-approx.html, last epoch
+    assert row["approx_kl"] == pytest.approx(np.mean(kls), rel=1e-5)
     # train()'s own numbers: line 15's parts and line 16's advantages, head by head
     r_i_hat = record["r_i"] / record["state"]["r_i_norm"].scale
     np.testing.assert_allclose(record["r_i_hat"], r_i_hat, rtol=1e-6)
@@ -1617,6 +1655,14 @@ def test_intervals_are_wilson_s_and_a_bootstrap_of_the_median():
     assert median == 3.0 and 1.0 <= low < 3.0 < high <= 5.0
     assert agv.bootstrap_median([7.0] * 5) == (7.0, 7.0, 7.0)   # no spread, no interval
     assert agv.bootstrap_median([1.0, math.inf, math.inf])[0] == math.inf
+
+
+def test_solved_is_the_first_return_of_4_8_over_a_full_window_of_100_episodes():
+    row = lambda step, episodes, ret: dict(global_step=step, wall_s=step / 10, episodes=episodes,
+                                           return_mean=ret)
+    rows = [row(1, 100, 4.79), row(2, 99, 4.95), row(3, 100, 4.80), row(4, 100, 4.9)]
+    assert agv.solved_at(rows) == (3, 0.3)   # not 4.79; not a window of 99 episodes
+    assert agv.solved_at(rows[:2]) is None
 
 
 def test_results_table_counts_failed_seeds_in_the_median_and_runs_that_fell_back():
