@@ -452,8 +452,8 @@ def test_same_seed_is_bit_identical_and_seeds_change_dynamic_targets():
             out.append(obs)
             targets.append(arena.target_positions.copy())
         return np.stack(out), np.stack(targets)
-    (o1, t1), (o2, _) = run(11), run(11)
-    assert o1.tobytes() == o2.tobytes()
+    (o1, t1), (o2, t2) = run(11), run(11)
+    assert o1.tobytes() == o2.tobytes() and t1.tobytes() == t2.tobytes()
     draws = [agv.AGVArena("simple_dynamic", 16, seed=s).reset()[0][:, 3:6] for s in (1, 2)]
     assert not np.array_equal(*draws)
 
