@@ -21,6 +21,16 @@ import rnd_ppo_agv as agv
 with warnings.catch_warnings():   # the design card allows no pytest.ini to register it in
     warnings.simplefilter("ignore", pytest.PytestUnknownMarkWarning)
     slow = pytest.mark.slow       # deselect with -m "not slow"
+    draws_curves = pytest.mark.draws_curves
+
+
+@pytest.fixture(autouse=True)
+def quick_curves(monkeypatch, request):
+    """The training runs of the tests write curves.png without drawing it (a tenth of a second
+    each); the curves' own test, marked draws_curves, draws them."""
+    if "draws_curves" not in request.keywords:
+        monkeypatch.setattr(agv, "plot_curves", lambda rows, path, title: agv.write_atomic(
+            path, lambda f: f.write(b"")))
 
 PAPER = {  # Section IV: start, target spots, MaxStep, arena side
     "simple_static": ((-5, -8), [(5, -1.5)], 2000, 20),
@@ -1285,6 +1295,26 @@ def test_flags_take_the_type_of_their_default():
     assert agv.flag_options(field)["action"] is agv.argparse.BooleanOptionalAction
 
 
+@draws_curves
+def test_curves_start_at_20_episodes_with_the_4_8_line_labelled_and_lengths_from_0(tmp_path,
+                                                                                  monkeypatch):
+    figures, real = [], agv.save_figure
+    monkeypatch.setattr(agv, "save_figure", lambda fig, *a, **k: (figures.append(fig),
+                                                                  real(fig, *a, **k)))
+    rows = [dict(global_step=k * 1000, episodes=min(5 * k, 100), return_mean=-1 + k / 10,
+                 ep_len_mean=900.0 - k) for k in range(1, 30)]   # 20 episodes from k = 4
+    agv.plot_curves(rows, str(tmp_path / "c.png"), "a run")
+    ax_r, ax_l = figures[0].axes[:2]
+    for ax in (ax_r, ax_l):
+        (line,) = [line for line in ax.get_lines() if line.get_label() != agv.SOLVED_RETURN and
+                   not line.get_label().startswith("return 4.8")]
+        y = line.get_ydata()
+        assert np.isnan(y[:3]).all() and not np.isnan(y[3:]).any()
+    assert ax_l.get_ylim()[0] == 0 and (tmp_path / "c.png").stat().st_size > 0
+    labels = [text.get_text() for text in figures[0].legends[0].get_texts()]
+    assert any(label.startswith(f"return {agv.SOLVED_RETURN}") for label in labels)
+
+
 def test_eval_says_it_runs_the_deterministic_policy_on_one_thread(finished_run, capsys,
                                                                  monkeypatch):
     threads = []
@@ -1295,9 +1325,11 @@ def test_eval_says_it_runs_the_deterministic_policy_on_one_thread(finished_run, 
     assert "over 2 episodes" in out and threads == [1]
 
 
-def test_episode_gif_has_a_frame_per_stride_of_each_episode(finished_run, tmp_path, monkeypatch):
+def test_episode_gif_has_a_frame_per_stride_of_each_episode(tmp_path, monkeypatch):
     from PIL import Image
-    model = copy_run(finished_run, tmp_path / "g") / "model.pt"
+    room = agv.Scene("room", 10.0, (-2.5, -2.5), ((2.5, 2.5),), ((-1.0, 0.0, 1.0, 1.0),), 60, 10.0)
+    monkeypatch.setitem(agv.SCENES, "room", room)   # short episodes: a quick GIF
+    model = agv.run(tiny_config(tmp_path / "g", scene="room"), quiet=True) + "/model.pt"
     once = agv.record_episodes(str(model), episodes=2)
     monkeypatch.setattr(agv, "record_episodes", lambda *args: once)   # animate's, recorded once
     _, _, recorded = once
