@@ -1737,7 +1737,7 @@ def test_compare_trains_both_algorithms_then_reuses_them(tmp_path, monkeypatch, 
     assert [(r / "model.pt").stat().st_mtime_ns for r in runs] == stamps
     assert [r["algo"] for r in rows] == ["ppo", "rnd_ppo"]
     table = agv.results_markdown(rows)
-    assert "| simple_static | ppo | 0/1 | - (none within" in table and "0.39M" in table
+    assert "| simple_static | ppo | 0/1 (0%-79%) | - (none within" in table and "0.39M" in table
     readme = tmp_path / "README.md"
     readme.write_text("intro\n<!-- results:start -->\nold\n<!-- results:end -->\nrest\n")
     agv.write_readme_results(table, str(readme))
