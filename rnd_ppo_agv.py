@@ -843,12 +843,13 @@ def train(cfg, start=None):
             r_i = r_i.reshape(T, N).cpu().numpy()
         # Lines 13-14: normalise r_i by the running std of its discounted return; r_e too
         # with --norm-r-e, as the paper writes it (off: see the README's "How a run fails")
+        r_i_hat, r_e_hat = r_i, batch["r_e"]
         if rnd_on:
             r_i_norm.update(r_i)
-        r_i_hat = r_i_norm.normalise(r_i) if rnd_on else r_i
+            r_i_hat = r_i_norm.normalise(r_i)
         if cfg.norm_r_e:
-            r_e_norm.update(batch["r_e"])
-        r_e_hat = r_e_norm.normalise(batch["r_e"]) if cfg.norm_r_e else batch["r_e"]
+            r_e_norm.update(r_e_hat)
+            r_e_hat = r_e_norm.normalise(r_e_hat)
         # Line 15: total reward
         r = cfg.alpha * r_e_hat + beta * r_i_hat
         # Line 16: advantages with the value (GAE; Eq. (4) is its lambda = 1 case). With two
