@@ -116,6 +116,8 @@ class Config:
     rnd_target_scale: float = _setting(1.0, "weight of the target's x, z in what f and f_hat "
                                        "see: above 1, novel means new with this target",
                                        RESEARCH)
+    target_obs: str = _setting("world", "obs 3:6, the target: world (the paper's), or agent: "
+                               "relative to the AGV", RESEARCH)
 
     def __post_init__(self):
         for name, own in ALGO_DEFAULTS.items():
@@ -279,7 +281,8 @@ class AGVArena:
     [-1, 1] are clipped (the learner may sample outside; only the env clips).
 
     Observation: float32 (num_envs, 76), in the paper's order:
-      [0:3]   agent position (x, 0.5, z)        [3:6] target position (x, 0.5, z)
+      [0:3]   agent position (x, 0.5, z)        [3:6] target position (x, 0.5, z); with
+              target_obs="agent", the target's x and z relative to the AGV's (beyond the paper)
       [6:8]   agent velocity (x, z)
       [8:76]  17 rays x [hit wall, hit target, nothing hit, distance / ray_length]:
               rays 0-9   (obs 8:48)  at heading + 0, 36, ..., 324 degrees (360-degree sensor)
@@ -297,9 +300,12 @@ class AGVArena:
     RecordEpisodeStatistics.
     """
 
-    def __init__(self, scene, num_envs=1, seed=None):
+    def __init__(self, scene, num_envs=1, seed=None, target_obs="world"):
         if int(num_envs) != num_envs or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        if target_obs not in ("world", "agent"):
+            raise ValueError(f"unknown target_obs {target_obs!r}; valid: world, agent")
+        self.target_obs = target_obs
         self.scene = check_scene(get_scene(scene))   # check_scene, the flood fill: after train()
         warn_if_unreachable(self.scene)
         self.num_envs = n = int(num_envs)
@@ -401,12 +407,13 @@ class AGVArena:
         goal = self.target_positions[idx] if goal is None else goal
         pos, vel = state[:, :2] - self.origins[idx], state[:, 2:]
         n, y = len(pos), np.full((len(pos), 1), HEIGHT_Y)
+        seen = goal - pos if self.target_obs == "agent" else goal   # Config.target_obs
         dist, kind = cast_rays(pos, headings[:, None] + RAY_OFFSETS, self.scene.side / 2,
                                self.shelves, goal, TARGET_RADIUS, self.scene.ray_length)
         rays = np.zeros((n, NUM_RAYS, RAY_FEATURES))
         rays[np.arange(n)[:, None], np.arange(NUM_RAYS), kind] = 1.0   # one-hot wall/target/none
         rays[..., 3] = np.minimum(dist / self.scene.ray_length, 1.0)
-        return np.concatenate([pos[:, :1], y, pos[:, 1:], goal[:, :1], y, goal[:, 1:], vel,
+        return np.concatenate([pos[:, :1], y, pos[:, 1:], seen[:, :1], y, seen[:, 1:], vel,
                                rays.reshape(n, -1)], axis=1).astype(np.float32)
 
     def step(self, actions):
@@ -806,7 +813,8 @@ def train(cfg, start=None):
     beta = cfg.beta if rnd_on else 0.0   # the PPO baseline: no intrinsic reward
     T, N, H, gamma = cfg.num_steps, cfg.num_envs, value_heads(cfg), cfg.gamma
     rng = np.random.default_rng(cfg.seed)   # actions' noise and minibatches
-    arena = AGVArena(scene_from_dict(start["scene"]) if start else cfg.scene, N, seed=cfg.seed)
+    arena = AGVArena(scene_from_dict(start["scene"]) if start else cfg.scene, N, seed=cfg.seed,
+                     target_obs=cfg.target_obs)
     obs, _ = arena.reset()
 
     # Lines 1-3: cfg holds the inputs; initialise theta (policy and critic), phi (f, fixed)
@@ -1002,7 +1010,7 @@ LIMITS = {**dict.fromkeys(("total_timesteps", "num_envs", "num_steps", "epochs",
                            "std_max", "rnd_target_scale"), (0, None)),
           **dict.fromkeys(("gamma", "gamma_i", "gae_lambda"), (0, 1)), "seed": (0, 2 ** 63 - 1)}
 CHOICES = dict(algo=("rnd_ppo", "ppo"), value_heads=(1, 2), rnd_input=tuple(RND_INPUTS),
-               device=("auto", "cpu", "cuda"))
+               device=("auto", "cpu", "cuda"), target_obs=("world", "agent"))
 
 
 def validate(cfg, scene=None):
@@ -1675,7 +1683,7 @@ def evaluate(model_path, episodes=100, render=None, seed=0):
     (steps, 2) array per episode), success (a boolean per episode), scene and seed (the
     model's). `render` is a PNG path for a top view of the paths."""
     cfg, scene, agent, _, obs_norm = load_policy(model_path)
-    arena = AGVArena(scene, episodes, seed=seed)
+    arena = AGVArena(scene, episodes, seed=seed, target_obs=cfg.target_obs)
     obs, _ = arena.reset()
     paths, running = [[p] for p in arena.positions], np.ones(episodes, bool)
     success, length = np.zeros(episodes, bool), np.zeros(episodes, int)
@@ -1702,11 +1710,11 @@ def novelty(model_path, grid=40, target=None):
     `target` in the observation: the first target spot if None), with a checkpoint's RND and
     normaliser: where it is still curious. Returns (xs, zs, r_i, scene): the grid's x and z,
     r_i of shape (grid, grid) with NaN inside shelves, and the checkpoint's scene."""
-    _, scene, _, rnd, obs_norm = load_policy(model_path)
+    cfg, scene, _, rnd, obs_norm = load_policy(model_path)
     h = scene.side / 2 - AGV_RADIUS
     xs = zs = np.linspace(-h, h, grid)
     points = np.array([(x, z) for z in zs for x in xs])
-    arena = AGVArena(scene, len(points), seed=0)
+    arena = AGVArena(scene, len(points), seed=0, target_obs=cfg.target_obs)
     arena.reset()
     arena.target_positions[:] = scene.targets[0] if target is None else target
     for body, origin, p in zip(arena.bodies, arena.origins, points):
@@ -1815,7 +1823,7 @@ def record_episodes(model_path, episodes=1, seed=0):
     hit and how far), the return so far and, for an RND-PPO model, Eq. (3)'s r_i of the
     observation (None for PPO, whose predictor never trained)."""
     cfg, scene, agent, rnd, obs_norm = load_policy(model_path)
-    arena, recorded = AGVArena(scene, 1, seed=seed), []
+    arena, recorded = AGVArena(scene, 1, seed=seed, target_obs=cfg.target_obs), []
 
     def view(o, ret, done, heading):
         rays, vel = o[0, 8:].reshape(NUM_RAYS, RAY_FEATURES), o[0, 6:8]
@@ -1824,7 +1832,8 @@ def record_episodes(model_path, episodes=1, seed=0):
         with torch.inference_mode():
             r_i = rnd.r_i(torch.as_tensor(obs_norm.normalise(o))).item() \
                 if cfg.algo == "rnd_ppo" else None
-        return dict(pos=o[0, [0, 2]], target=o[0, [3, 5]], heading=heading, ret=ret, done=done,
+        target = o[0, [3, 5]] + (o[0, [0, 2]] if cfg.target_obs == "agent" else 0.0)
+        return dict(pos=o[0, [0, 2]], target=target, heading=heading, ret=ret, done=done,
                     hit=rays[:, :3].argmax(1), dist=rays[:, 3] * scene.ray_length, r_i=r_i)
 
     obs, _ = arena.reset()

@@ -1111,6 +1111,34 @@ def test_rnd_target_scale_weights_only_the_target_s_coordinates_in_rnd_s_input()
     assert agv.make_networks(cfg)[1].seen(s)[0, 3] == 5 * s[0, 3]   # the setting reaches RND
 
 
+def test_target_obs_agent_gives_the_target_relative_to_the_agv_in_training_and_evaluation(
+        tmp_path, monkeypatch):
+    world, agent = (agv.AGVArena("simple_dynamic", 6, seed=2, target_obs=k) for k in
+                    ("world", "agent"))
+    (o_w, _), (o_a, _) = world.reset(), agent.reset()
+    for _ in range(30):   # the same drive in both, through restarts at new targets
+        a = np.random.default_rng(len(o_w)).uniform(-1, 1, (6, 2))
+        o_w, *_, info_w = world.step(a)
+        o_a, *_, info_a = agent.step(a)
+    pos, goal = agent.positions, agent.target_positions
+    np.testing.assert_allclose(o_a[:, [3, 5]], goal - pos, atol=1e-5)
+    np.testing.assert_allclose(o_w[:, [3, 5]], goal, atol=1e-6)
+    assert np.array_equal(np.delete(o_a, [3, 5], 1), np.delete(o_w, [3, 5], 1))
+    assert (o_a[:, 4] == agv.HEIGHT_Y).all()
+    # the setting reaches the arena of train(), evaluate() and the GIF's recording
+    seen = []
+    real_init = agv.AGVArena.__init__
+    monkeypatch.setattr(agv.AGVArena, "__init__", lambda self, *a, **kw: (
+        seen.append(kw.get("target_obs", "world")), real_init(self, *a, **kw))[1])
+    out = agv.run(tiny_config(tmp_path, scene="simple_dynamic", target_obs="agent"), quiet=True)
+    agv.evaluate(out + "/model.pt", episodes=2)
+    _, scene, recorded = agv.record_episodes(out + "/model.pt")
+    assert set(seen) == {"agent"}
+    assert tuple(recorded[0][0]["target"]) in [tuple(t) for t in scene.targets]
+    with pytest.raises(ValueError, match="unknown target_obs 'ego'; valid: world, agent"):
+        agv.validate(agv.Config(target_obs="ego"))
+
+
 @slow
 def test_short_training_beats_a_random_policy(tmp_path, monkeypatch):
     # A small open room: the target is 7 m away in a straight line, MaxStep 200.
