@@ -116,6 +116,8 @@ class Config:
     rnd_target_scale: float = _setting(1.0, "weight of the target's x, z in what f and f_hat "
                                        "see: above 1, novel means new with this target",
                                        RESEARCH)
+    episodic_cell: float = _setting(0.0, "side (m) of the cells of r_i's episodic count: r_i / "
+                                    "sqrt(visits this episode); 0: off", RESEARCH)
     target_obs: str = _setting("world", "obs 3:6, the target: world (the paper's), or agent: "
                                "relative to the AGV", RESEARCH)
 
@@ -618,6 +620,31 @@ class RND(nn.Module):
         return (self.f_hat(x) - (self.f(x) if f_s is None else f_s)).pow(2).sum(-1)
 
 
+class EpisodicCount:
+    """Beyond the paper: r_i's episodic factor (Config.episodic_cell), the count form of NGU's
+    episodic novelty (Badia et al., 2020). Each env counts its AGV's visits to each square cell
+    of side `cell` in the current episode, and r_i on s_t+1 is divided by the square root of the
+    visits to its cell so far. RND's novelty is lifelong: a place stays novel for many episodes.
+    Within one episode the count makes the places it has already seen dull, so an episode whose
+    target is not where the policy drives goes on to new ground instead of circling there."""
+
+    def __init__(self, num_envs, side, cell):
+        self.k, self.cell, self.half = max(1, math.ceil(side / cell)), cell, side / 2
+        self.visits = np.zeros((num_envs, self.k ** 2))
+
+    def factor(self, pos, done):
+        """1 / sqrt(n) for each s_t+1: pos (T, N, 2) its AGV's x and z, done (T, N) its episode
+        ended there; n counts the visits to its cell in its episode, this one included."""
+        ij = np.clip(((pos + self.half) / self.cell).astype(int), 0, self.k - 1)
+        cells, envs, n = ij[..., 0] * self.k + ij[..., 1], np.arange(pos.shape[1]), np.empty(
+            done.shape)
+        for t in range(len(done)):
+            self.visits[envs, cells[t]] += 1
+            n[t] = self.visits[envs, cells[t]]
+            self.visits[done[t]] = 0   # the env's next episode starts with no visits
+        return 1.0 / np.sqrt(n)
+
+
 def gae(r, v, v_next, terminated, done, gamma, lam):
     """Advantages A_t and returns A_t + V(s_t) by generalised advantage estimation.
 
@@ -825,6 +852,8 @@ def train(cfg, start=None):
     obs_norm = RunningMeanStd(OBS_DIM)
     r_e_norm = RewardNormaliser(N, gamma)
     r_i_norm = RewardNormaliser(N, cfg.gamma_i, cfg.r_i_window or math.inf)
+    # (ours) r_i's episodic count: not in checkpoints, as a resumed run starts new episodes
+    episodic = EpisodicCount(N, arena.scene.side, cfg.episodic_cell or arena.scene.side)
     state = dict(agent=agent, rnd=rnd, opt=opt, rnd_opt=rnd_opt, obs_norm=obs_norm,
                  r_e_norm=r_e_norm, r_i_norm=r_i_norm, rng=rng, arena=arena)
     if start:   # go on where a checkpoint stopped (run() has checked that it fits)
@@ -843,12 +872,15 @@ def train(cfg, start=None):
         # Line 6: update the observation normalisation parameters with T_m
         obs_norm.update(batch["s_next"])
         # Lines 7-12: intrinsic reward r_i of Eq. (3) on s_t+1, and N_pre Adam steps of f_hat
-        r_i, rnd_losses = np.zeros((T, N)), []
+        r_i, rnd_losses, dull = np.zeros((T, N)), [], np.ones((T, N))
         if rnd_on:
             s_next_hat = obs_norm.normalise(batch["s_next"].reshape(T * N, OBS_DIM))
             r_i, rnd_losses = train_predictor(rnd, rnd_opt, torch.as_tensor(
                 s_next_hat, device=device), cfg.n_pre, cfg.batch_size, rng)
             r_i = r_i.reshape(T, N).cpu().numpy()
+            if cfg.episodic_cell:   # ours: a place seen again in this episode is less novel
+                dull = episodic.factor(batch["s_next"][..., [0, 2]], batch["done"])
+                r_i = r_i * dull
         # Lines 13-14: normalise r_i by the running std of its discounted return; r_e too
         # with --norm-r-e, as the paper writes it (off: see the README's "How a run fails")
         r_i_hat, r_e_hat = r_i, batch["r_e"]
@@ -882,8 +914,8 @@ def train(cfg, start=None):
         updates = ppo_update(agent, opt, data, cfg, rng)
         global_step += T * N
         yield dict(batch, global_step=global_step, lr=lr, state=state, r_i=r_i,
-                   rnd_losses=rnd_losses, r_i_hat=r_i_hat, r_e_hat=r_e_hat, r=r, adv=adv,
-                   ret=ret, updates=updates)
+                   r_i_episodic=dull, rnd_losses=rnd_losses, r_i_hat=r_i_hat, r_e_hat=r_e_hat,
+                   r=r, adv=adv, ret=ret, updates=updates)
 
 
 # =============================================================================================
@@ -1007,7 +1039,7 @@ LIMITS = {**dict.fromkeys(("total_timesteps", "num_envs", "num_steps", "epochs",
                            "hidden", "layers", "rnd_hidden", "rnd_k", "torch_threads"), (1, None)),
           **dict.fromkeys(("n_pre", "warmup_steps", "alpha", "beta", "lr", "rnd_lr", "ent_coef",
                            "vf_coef", "max_grad_norm", "clip_eps", "bound_coef", "r_i_window",
-                           "std_max", "rnd_target_scale"), (0, None)),
+                           "std_max", "rnd_target_scale", "episodic_cell"), (0, None)),
           **dict.fromkeys(("gamma", "gamma_i", "gae_lambda"), (0, 1)), "seed": (0, 2 ** 63 - 1)}
 CHOICES = dict(algo=("rnd_ppo", "ppo"), value_heads=(1, 2), rnd_input=tuple(RND_INPUTS),
                device=("auto", "cpu", "cuda"), target_obs=("world", "agent"))
@@ -2429,6 +2461,10 @@ def explain_lines(record, cfg, total):
             after = rnd.r_i(torch.as_tensor(obs_norm.normalise(record["s_next"]))).numpy()
         text = [f"r_i, Eq. (3), on s_t+1:             {stats(record['r_i'])}",
                 f"after N_pre = {cfg.n_pre} Adam steps of f_hat: {stats(after)}"]
+        if cfg.episodic_cell:
+            text[0] = text[0].replace("Eq. (3)", "Eq. (3) / sqrt(visits)")
+            text += [f"(ours) 1 / sqrt(visits to the AGV's {cfg.episodic_cell:g} m cell this "
+                     f"episode), by which r_i was multiplied: {stats(record['r_i_episodic'])}"]
     else:
         text = ["PPO: no intrinsic reward, the predictor is not trained (r_i = 0)"]
     yield "Lines 7-12", "for N_pre steps: r_i = ||f_hat(s_t+1) - f(s_t+1)||^2 (Eq. 3), and " \

@@ -1111,6 +1111,37 @@ def test_rnd_target_scale_weights_only_the_target_s_coordinates_in_rnd_s_input()
     assert agv.make_networks(cfg)[1].seen(s)[0, 3] == 5 * s[0, 3]   # the setting reaches RND
 
 
+def test_episodic_count_divides_r_i_by_the_root_of_this_episode_s_visits_to_its_cell():
+    count = agv.EpisodicCount(num_envs=2, side=4.0, cell=2.0)   # 2 x 2 cells of 2 m
+    pos = np.array([[[-1.5, -1.5], [0.5, 0.5]],    # t=0: env 0 in cell (0, 0), env 1 in (1, 1)
+                    [[-0.5, -0.5], [1.5, 1.9]],    # t=1: both in the same cells again
+                    [[-1.0, -1.0], [-1.5, 1.5]],   # t=2: env 0 again, and its episode ends;
+                    [[-1.0, -1.0], [0.6, 0.6]]])   # env 1 in (0, 1), then back in (1, 1)
+    done = np.zeros((4, 2), bool)
+    done[2, 0] = True
+    np.testing.assert_allclose(count.factor(pos, done), [[1, 1], [2 ** -0.5, 2 ** -0.5],
+                                                         [3 ** -0.5, 1], [1, 3 ** -0.5]])
+    # the visits go on into the next iteration while the episode does
+    np.testing.assert_allclose(count.factor(pos[:1], done[:1]), [[2 ** -0.5, 4 ** -0.5]])
+    edge = agv.EpisodicCount(1, 4.0, 2.0)   # a centre on the wall's face counts in its cell
+    assert edge.factor(np.array([[[2.0, -2.0]]]), np.zeros((1, 1), bool)) == 1.0
+    assert edge.visits.sum() == 1 and edge.visits[0, 2] == 1
+
+
+def test_episodic_cell_multiplies_r_i_by_that_factor_and_is_off_at_0(tmp_path):
+    plain = next(agv.train(tiny_config(tmp_path)))
+    damped = next(agv.train(tiny_config(tmp_path, episodic_cell=2.0)))
+    np.testing.assert_array_equal(damped["s_next"], plain["s_next"])   # the same first T_m
+    assert (plain["r_i_episodic"] == 1).all()
+    factor = agv.EpisodicCount(TINY["num_envs"], agv.SCENES["simple_static"].side, 2.0).factor(
+        plain["s_next"][..., [0, 2]], plain["done"])
+    np.testing.assert_array_equal(damped["r_i_episodic"], factor)
+    assert factor.min() < 0.5 and factor.max() == 1.0   # revisits damped, first visits not
+    np.testing.assert_allclose(damped["r_i"], plain["r_i"] * factor, rtol=1e-6)
+    np.testing.assert_allclose(damped["r_i_hat"], damped["r_i"] / damped["state"][
+        "r_i_norm"].scale, rtol=1e-6)   # line 13 normalises the damped r_i
+
+
 def test_target_obs_agent_gives_the_target_relative_to_the_agv_in_training_and_evaluation(
         tmp_path, monkeypatch):
     world, agent = (agv.AGVArena("simple_dynamic", 6, seed=2, target_obs=k) for k in
@@ -1293,6 +1324,7 @@ def test_ctrl_c_saves_everything_and_exits_130_saying_how_to_continue(tmp_path):
     (["--seed", str(2 ** 64)], "seed must lie in [0, 2^63-1]"),
     (["--beta", "inf"], "beta must be a finite number"),
     (["--std-max", "1e-400"], "too small for a float"),
+    (["--episodic-cell", "-1"], "episodic_cell must be at least 0"),
     (["--adv-norm", "--batch-size", "1"], "batch_size must be at least 2"),
     (["--total-timesteps", "1000"], "leaves no training after the 2,048 warm-up steps"),
 ])
