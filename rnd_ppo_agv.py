@@ -116,7 +116,7 @@ class Config:
     rnd_target_scale: float = _setting(1.0, "weight of the target's x, z in what f and f_hat "
                                        "see: above 1, novel means new with this target",
                                        RESEARCH)
-    episodic_cell: float = _setting(0.0, "side (m) of the cells of r_i's episodic count: r_i / "
+    episodic_cell: float = _setting(2.0, "side (m) of the cells of r_i's episodic count: r_i / "
                                     "sqrt(visits this episode); 0: off", RESEARCH)
     target_obs: str = _setting("world", "obs 3:6, the target: world (the paper's), or agent: "
                                "relative to the AGV", RESEARCH)
@@ -708,7 +708,9 @@ def total_loss(agent, mb, cfg):
 #   6        update the observation normalisation parameters with T_m
 #   7-12     for N_pre steps: r_i = ||f_hat(s_t+1) - f(s_t+1)||^2 (Eq. 3), Adam on phi_hat
 #            (line 11). Ours: r_i once, on every s_t+1 of T_m (lines 8-9's samples are
-#            T_m's), then N_pre Adam steps on minibatches of B
+#            T_m's), then N_pre Adam steps on minibatches of B; and r_i divided by the
+#            root of this episode's visits to the AGV's cell (EpisodicCount; README: How a
+#            run fails)
 #   13-14    normalise r_i and r_e (ours: r_e only with --norm-r-e; README: How a run fails)
 #   15       total reward r = alpha r_e_hat + beta r_i_hat (ours, with two value heads: the
 #            sum is taken over the two parts' advantages on line 16, and r itself is unused)

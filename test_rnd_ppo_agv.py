@@ -999,7 +999,8 @@ def test_lines_7_to_12_take_r_i_on_s_t_plus_1_then_n_pre_predictor_steps(tmp_pat
     state = record["state"]
     with torch.no_grad():
         on_next = state["rnd"].r_i(torch.as_tensor(state["obs_norm"].normalise(record["s_next"])))
-    np.testing.assert_allclose(record["r_i"], on_next.numpy(), rtol=1e-5)
+    # Eq. (3) on s_t+1, divided by the root of the episode's visits to the cell (the default)
+    np.testing.assert_allclose(record["r_i"], on_next.numpy() * record["r_i_episodic"], rtol=1e-5)
     for n_pre in (1, 3):
         record = next(agv.train(tiny_config(tmp_path, n_pre=n_pre)))
         assert record["state"]["rnd_opt"].steps == len(record["rnd_losses"]) == n_pre
@@ -1129,8 +1130,9 @@ def test_episodic_count_divides_r_i_by_the_root_of_this_episode_s_visits_to_its_
 
 
 def test_episodic_cell_multiplies_r_i_by_that_factor_and_is_off_at_0(tmp_path):
-    plain = next(agv.train(tiny_config(tmp_path)))
+    plain = next(agv.train(tiny_config(tmp_path, episodic_cell=0.0)))
     damped = next(agv.train(tiny_config(tmp_path, episodic_cell=2.0)))
+    assert agv.Config().episodic_cell == 2.0   # the default
     np.testing.assert_array_equal(damped["s_next"], plain["s_next"])   # the same first T_m
     assert (plain["r_i_episodic"] == 1).all()
     factor = agv.EpisodicCount(TINY["num_envs"], agv.SCENES["simple_static"].side, 2.0).factor(
