@@ -2461,12 +2461,13 @@ def explain_lines(record, cfg, total):
     if rnd_on:
         with torch.inference_mode():
             after = rnd.r_i(torch.as_tensor(obs_norm.normalise(record["s_next"]))).numpy()
-        text = [f"r_i, Eq. (3), on s_t+1:             {stats(record['r_i'])}",
+        text = [f"r_i, Eq. (3), on s_t+1:             "
+                f"{stats(record['r_i'] / record['r_i_episodic'])}",
                 f"after N_pre = {cfg.n_pre} Adam steps of f_hat: {stats(after)}"]
         if cfg.episodic_cell:
-            text[0] = text[0].replace("Eq. (3)", "Eq. (3) / sqrt(visits)")
-            text += [f"(ours) 1 / sqrt(visits to the AGV's {cfg.episodic_cell:g} m cell this "
-                     f"episode), by which r_i was multiplied: {stats(record['r_i_episodic'])}"]
+            text += [f"(ours) r_i divided by the root of this episode's visits to the AGV's "
+                     f"{cfg.episodic_cell:g} m cell:", f"  1 / sqrt(visits) "
+                     f"{stats(record['r_i_episodic'])}", f"  r_i then {stats(record['r_i'])}"]
     else:
         text = ["PPO: no intrinsic reward, the predictor is not trained (r_i = 0)"]
     yield "Lines 7-12", "for N_pre steps: r_i = ||f_hat(s_t+1) - f(s_t+1)||^2 (Eq. 3), and " \
