@@ -117,9 +117,9 @@ class Config:
                                        "see: above 1, novel means new with this target",
                                        RESEARCH)
     episodic_cell: float = _setting(2.0, "side (m) of the cells of r_i's episodic count: r_i / "
-                                    "sqrt(visits this episode); 0: off", RESEARCH)
+                                    "sqrt(decisions in the cell this episode); 0: off", RESEARCH)
     target_obs: str = _setting("world", "obs 3:6, the target: world (the paper's), or agent: "
-                               "relative to the AGV", RESEARCH)
+                               "relative to the AGV, the same pull wherever it is", RESEARCH)
 
     def __post_init__(self):
         for name, own in ALGO_DEFAULTS.items():
@@ -161,6 +161,7 @@ NUM_RAYS = len(RAY_OFFSETS)                      # 17
 TAGS = ("wall", "target")                        # shelves are tagged "wall"
 RAY_FEATURES = len(TAGS) + 2                     # [hit wall, hit target, nothing hit, dist/len]
 OBS_DIM = 8 + NUM_RAYS * RAY_FEATURES            # 8 internal + 68 ray = 76
+TARGET_OBS = ("world", "agent")   # obs 3:6, the target: where it is, or where from the AGV
 
 
 @dataclasses.dataclass(frozen=True)
@@ -305,8 +306,8 @@ class AGVArena:
     def __init__(self, scene, num_envs=1, seed=None, target_obs="world"):
         if int(num_envs) != num_envs or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
-        if target_obs not in ("world", "agent"):
-            raise ValueError(f"unknown target_obs {target_obs!r}; valid: world, agent")
+        if target_obs not in TARGET_OBS:
+            raise ValueError(f"unknown target_obs {target_obs!r}; valid: {', '.join(TARGET_OBS)}")
         self.target_obs = target_obs
         self.scene = check_scene(get_scene(scene))   # check_scene, the flood fill: after train()
         warn_if_unreachable(self.scene)
@@ -587,8 +588,9 @@ class ActorCritic(nn.Module):
 
 # The observation columns RND's networks see (Config.rnd_input). "all" is the paper's: the whole
 # normalised observation, 68 of whose 76 numbers are rays, and rays in one aisle look like rays
-# in the next. "position" is the AGV's and the target's x, z (columns 0, 2, 3, 5): novel then
-# means a place not yet been to, with this target.
+# in the next. "position" is the AGV's and the target's x, z (columns 0, 2, 3, 5; with
+# target_obs "agent", the target's from the AGV): novel then means a place not yet been to, with
+# this target.
 RND_INPUTS = {"all": list(range(OBS_DIM)), "position": [0, 2, 3, 5]}
 
 
@@ -622,15 +624,17 @@ class RND(nn.Module):
 
 class EpisodicCount:
     """Beyond the paper: r_i's episodic factor (Config.episodic_cell), the count form of NGU's
-    episodic novelty (Badia et al., 2020). Each env counts its AGV's visits to each square cell
-    of side `cell` in the current episode, and r_i on s_t+1 is divided by the square root of the
-    visits to its cell so far. RND's novelty is lifelong: a place stays novel for many episodes.
-    Within one episode the count makes the places it has already seen dull, so an episode whose
-    target is not where the policy drives goes on to new ground instead of circling there."""
+    episodic novelty (Badia et al., 2020). Each env counts the decisions its AGV has ended in
+    each square cell of side `cell` in the current episode (a pass through a 2 m cell is a few),
+    and r_i on s_t+1 is divided by the square root of its cell's count so far. RND's novelty is
+    lifelong: a place stays novel for many episodes. Within one episode the count makes the
+    places it has already seen dull, so an episode that has not met its target is paid to go on
+    to new ground. (The policy and V_i do not see the count, as NGU's recurrent agent sees its
+    memory: r_i is no longer a function of s_t+1 alone.)"""
 
     def __init__(self, num_envs, side, cell):
         self.k, self.cell, self.half = max(1, math.ceil(side / cell)), cell, side / 2
-        self.visits = np.zeros((num_envs, self.k ** 2))
+        self.visits = np.zeros((num_envs, self.k ** 2), np.int32)
 
     def factor(self, pos, done):
         """1 / sqrt(n) for each s_t+1: pos (T, N, 2) its AGV's x and z, done (T, N) its episode
@@ -855,7 +859,7 @@ def train(cfg, start=None):
     r_e_norm = RewardNormaliser(N, gamma)
     r_i_norm = RewardNormaliser(N, cfg.gamma_i, cfg.r_i_window or math.inf)
     # (ours) r_i's episodic count: not in checkpoints, as a resumed run starts new episodes
-    episodic = EpisodicCount(N, arena.scene.side, cfg.episodic_cell or arena.scene.side)
+    episodic = EpisodicCount(N, arena.scene.side, cfg.episodic_cell) if cfg.episodic_cell else None
     state = dict(agent=agent, rnd=rnd, opt=opt, rnd_opt=rnd_opt, obs_norm=obs_norm,
                  r_e_norm=r_e_norm, r_i_norm=r_i_norm, rng=rng, arena=arena)
     if start:   # go on where a checkpoint stopped (run() has checked that it fits)
@@ -874,15 +878,15 @@ def train(cfg, start=None):
         # Line 6: update the observation normalisation parameters with T_m
         obs_norm.update(batch["s_next"])
         # Lines 7-12: intrinsic reward r_i of Eq. (3) on s_t+1, and N_pre Adam steps of f_hat
-        r_i, rnd_losses, dull = np.zeros((T, N)), [], np.ones((T, N))
+        r_i, rnd_losses, episodic_factor = np.zeros((T, N)), [], np.ones((T, N))
         if rnd_on:
             s_next_hat = obs_norm.normalise(batch["s_next"].reshape(T * N, OBS_DIM))
             r_i, rnd_losses = train_predictor(rnd, rnd_opt, torch.as_tensor(
                 s_next_hat, device=device), cfg.n_pre, cfg.batch_size, rng)
             r_i = r_i.reshape(T, N).cpu().numpy()
             if cfg.episodic_cell:   # ours: a place seen again in this episode is less novel
-                dull = episodic.factor(batch["s_next"][..., [0, 2]], batch["done"])
-                r_i = r_i * dull
+                episodic_factor = episodic.factor(batch["s_next"][..., [0, 2]], batch["done"])
+                r_i = r_i * episodic_factor
         # Lines 13-14: normalise r_i by the running std of its discounted return; r_e too
         # with --norm-r-e, as the paper writes it (off: see the README's "How a run fails")
         r_i_hat, r_e_hat = r_i, batch["r_e"]
@@ -916,8 +920,8 @@ def train(cfg, start=None):
         updates = ppo_update(agent, opt, data, cfg, rng)
         global_step += T * N
         yield dict(batch, global_step=global_step, lr=lr, state=state, r_i=r_i,
-                   r_i_episodic=dull, rnd_losses=rnd_losses, r_i_hat=r_i_hat, r_e_hat=r_e_hat,
-                   r=r, adv=adv, ret=ret, updates=updates)
+                   episodic_factor=episodic_factor, rnd_losses=rnd_losses, r_i_hat=r_i_hat,
+                   r_e_hat=r_e_hat, r=r, adv=adv, ret=ret, updates=updates)
 
 
 # =============================================================================================
@@ -1044,7 +1048,7 @@ LIMITS = {**dict.fromkeys(("total_timesteps", "num_envs", "num_steps", "epochs",
                            "std_max", "rnd_target_scale", "episodic_cell"), (0, None)),
           **dict.fromkeys(("gamma", "gamma_i", "gae_lambda"), (0, 1)), "seed": (0, 2 ** 63 - 1)}
 CHOICES = dict(algo=("rnd_ppo", "ppo"), value_heads=(1, 2), rnd_input=tuple(RND_INPUTS),
-               device=("auto", "cpu", "cuda"), target_obs=("world", "agent"))
+               device=("auto", "cpu", "cuda"), target_obs=TARGET_OBS)
 
 
 def validate(cfg, scene=None):
@@ -1077,6 +1081,8 @@ def validate(cfg, scene=None):
             problems.append(str(e))
     if cfg.device == "cuda" and not torch.cuda.is_available():
         problems.append("device cuda was asked for, but torch sees no CUDA device")
+    if 0 < cfg.episodic_cell < 0.1:   # a count per cell per env: 0.1 m in 40 m is 160,000
+        problems.append(f"episodic_cell must be 0 (off) or at least 0.1 m, got {cfg.episodic_cell}")
     if cfg.adv_norm and cfg.batch_size < 2:
         problems.append("adv_norm divides by a minibatch's std: batch_size must be at least 2")
     if cfg.batch_size > cfg.num_envs * cfg.num_steps:
@@ -1341,7 +1347,7 @@ class RunFiles:
         the directory's model.pt, and short of total_timesteps."""
         model, free = snapshot_path(self.out, 100), ("total_timesteps", "device", "torch_threads",
                                                      "out")
-        on_disk = read_json(config) if os.path.isfile(config) else ckpt["config"]
+        on_disk = {**SINCE, **read_json(config)} if os.path.isfile(config) else ckpt["config"]
         differ = sorted(k for k in set(on_disk) | set(ckpt["config"]) if k not in free
                         and on_disk.get(k) != ckpt["config"].get(k))
         ahead = load_checkpoint(model)["global_step"] if os.path.exists(model) and \
@@ -1530,6 +1536,9 @@ def write_atomic(path, write):
                        e.errno == errno.ENOSPC else str(e.strerror or e)) + kept) from None
 
 
+# Settings that came after the first model.pt files, with the value that reproduces a run from
+# before them: a saved config without one resumes and evaluates as it trained.
+SINCE = {"episodic_cell": 0.0}
 CHECKPOINT_KEYS = dict(config=dict, scene=dict, global_step=int, wall_s=(int, float),
                        episodes=list, rng=dict, arena_rng=dict, torch_rng=torch.Tensor,
                        **dict.fromkeys(PARTS, dict))
@@ -1556,6 +1565,7 @@ def load_checkpoint(path, device="cpu", fit=False):
     if unknown:
         raise RunError(f"{path} has settings this program does not know: "
                        f"{', '.join(sorted(unknown))}")
+    ckpt["config"] = {**SINCE, **ckpt["config"]}
     try:   # the device it trained on need not be this machine's: run() takes its own
         cfg = validate(Config(**{**ckpt["config"], "device": "auto"}),
                        scene_from_dict(ckpt["scene"]))
@@ -2098,7 +2108,7 @@ def run_status(cfg):
     settings, resumable) or 'new': may a study reuse this run?"""
     out, model = run_dir(cfg), snapshot_path(run_dir(cfg), 100)
     try:
-        same = read_json(os.path.join(out, "config.json")) == dataclasses.asdict(cfg)
+        same = {**SINCE, **read_json(os.path.join(out, "config.json"))} == dataclasses.asdict(cfg)
     except (OSError, RunError):
         return "new"
     if not same or not os.path.exists(model):
@@ -2462,12 +2472,12 @@ def explain_lines(record, cfg, total):
         with torch.inference_mode():
             after = rnd.r_i(torch.as_tensor(obs_norm.normalise(record["s_next"]))).numpy()
         text = [f"r_i, Eq. (3), on s_t+1:             "
-                f"{stats(record['r_i'] / record['r_i_episodic'])}",
+                f"{stats(record['r_i'] / record['episodic_factor'])}",
                 f"after N_pre = {cfg.n_pre} Adam steps of f_hat: {stats(after)}"]
         if cfg.episodic_cell:
             text += [f"(ours) r_i divided by the root of this episode's visits to the AGV's "
                      f"{cfg.episodic_cell:g} m cell:", f"  1 / sqrt(visits) "
-                     f"{stats(record['r_i_episodic'])}", f"  r_i then {stats(record['r_i'])}"]
+                     f"{stats(record['episodic_factor'])}", f"  r_i then {stats(record['r_i'])}"]
     else:
         text = ["PPO: no intrinsic reward, the predictor is not trained (r_i = 0)"]
     yield "Lines 7-12", "for N_pre steps: r_i = ||f_hat(s_t+1) - f(s_t+1)||^2 (Eq. 3), and " \

@@ -3,6 +3,7 @@
 Run: python -m pytest -q (everything), or python -m pytest -q -m "not slow" (seconds).
 """
 import dataclasses
+import json
 import math
 import os
 import signal
@@ -1000,7 +1001,7 @@ def test_lines_7_to_12_take_r_i_on_s_t_plus_1_then_n_pre_predictor_steps(tmp_pat
     with torch.no_grad():
         on_next = state["rnd"].r_i(torch.as_tensor(state["obs_norm"].normalise(record["s_next"])))
     # Eq. (3) on s_t+1, divided by the root of the episode's visits to the cell (the default)
-    np.testing.assert_allclose(record["r_i"], on_next.numpy() * record["r_i_episodic"], rtol=1e-5)
+    np.testing.assert_allclose(record["r_i"], on_next.numpy() * record["episodic_factor"], rtol=1e-5)
     for n_pre in (1, 3):
         record = next(agv.train(tiny_config(tmp_path, n_pre=n_pre)))
         assert record["state"]["rnd_opt"].steps == len(record["rnd_losses"]) == n_pre
@@ -1119,55 +1120,92 @@ def test_episodic_count_divides_r_i_by_the_root_of_this_episode_s_visits_to_its_
                     [[-1.0, -1.0], [-1.5, 1.5]],   # t=2: env 0 again, and its episode ends;
                     [[-1.0, -1.0], [0.6, 0.6]]])   # env 1 in (0, 1), then back in (1, 1)
     done = np.zeros((4, 2), bool)
-    done[2, 0] = True
+    done[2, 0] = done[3, 1] = True                 # env 1's episode ends on the last row
     np.testing.assert_allclose(count.factor(pos, done), [[1, 1], [2 ** -0.5, 2 ** -0.5],
                                                          [3 ** -0.5, 1], [1, 3 ** -0.5]])
-    # the visits go on into the next iteration while the episode does
-    np.testing.assert_allclose(count.factor(pos[:1], done[:1]), [[2 ** -0.5, 4 ** -0.5]])
-    edge = agv.EpisodicCount(1, 4.0, 2.0)   # a centre on the wall's face counts in its cell
-    assert edge.factor(np.array([[[2.0, -2.0]]]), np.zeros((1, 1), bool)) == 1.0
-    assert edge.visits.sum() == 1 and edge.visits[0, 2] == 1
+    # the next iteration: env 0's episode goes on, env 1's is new
+    np.testing.assert_allclose(count.factor(pos[:1], done[:1]), [[2 ** -0.5, 1]])
+    edge = agv.EpisodicCount(1, 5.0, 2.0)   # 3 x 3 cells, the last 1 m wide
+    wall = np.array([[[2.5, 2.5]], [[2.4, -2.5]], [[2.5, 2.4]]])   # on the walls' faces
+    np.testing.assert_allclose(edge.factor(wall, np.zeros((3, 1), bool)).ravel(),
+                               [1, 1, 2 ** -0.5])
+    assert edge.visits.shape == (1, 9) and edge.visits[0, 8] == 2 and edge.visits[0, 6] == 1
 
 
-def test_episodic_cell_multiplies_r_i_by_that_factor_and_is_off_at_0(tmp_path):
-    plain = next(agv.train(tiny_config(tmp_path, episodic_cell=0.0)))
-    damped = next(agv.train(tiny_config(tmp_path, episodic_cell=2.0)))
+def test_episodic_cell_multiplies_r_i_by_that_factor_before_line_13_and_is_off_at_0(tmp_path):
+    plain = agv.train(tiny_config(tmp_path, episodic_cell=0.0))
+    damped = agv.train(tiny_config(tmp_path, episodic_cell=2.0))
     assert agv.Config().episodic_cell == 2.0   # the default
-    np.testing.assert_array_equal(damped["s_next"], plain["s_next"])   # the same first T_m
-    assert (plain["r_i_episodic"] == 1).all()
-    factor = agv.EpisodicCount(TINY["num_envs"], agv.SCENES["simple_static"].side, 2.0).factor(
-        plain["s_next"][..., [0, 2]], plain["done"])
-    np.testing.assert_array_equal(damped["r_i_episodic"], factor)
+    p1, d1 = next(plain), next(damped)
+    np.testing.assert_array_equal(d1["s_next"], p1["s_next"])   # the same first T_m
+    assert (p1["episodic_factor"] == 1).all()
+    count = agv.EpisodicCount(TINY["num_envs"], agv.SCENES["simple_static"].side, 2.0)
+    factor = count.factor(p1["s_next"][..., [0, 2]], p1["done"])
+    np.testing.assert_array_equal(d1["episodic_factor"], factor)
     assert factor.min() < 0.5 and factor.max() == 1.0   # revisits damped, first visits not
-    np.testing.assert_allclose(damped["r_i"], plain["r_i"] * factor, rtol=1e-6)
-    np.testing.assert_allclose(damped["r_i_hat"], damped["r_i"] / damped["state"][
-        "r_i_norm"].scale, rtol=1e-6)   # line 13 normalises the damped r_i
+    np.testing.assert_allclose(d1["r_i"], p1["r_i"] * factor, rtol=1e-6)
+    # line 13's statistics are those of the damped r_i
+    line_13 = agv.RewardNormaliser(TINY["num_envs"], d1["state"]["r_i_norm"].gamma,
+                                   agv.Config().r_i_window)
+    line_13.update(d1["r_i"])
+    assert float(d1["state"]["r_i_norm"].scale) == pytest.approx(float(line_13.scale))
+    np.testing.assert_allclose(d1["r_i_hat"], d1["r_i"] / line_13.scale, rtol=1e-6)
+    # the counts go on into the next iteration, as the episodes do
+    d2 = next(damped)
+    np.testing.assert_array_equal(d2["episodic_factor"], count.factor(
+        d2["s_next"][..., [0, 2]], d2["done"]))
+    with pytest.raises(ValueError, match="episodic_cell must be 0 .off. or at least 0.1 m"):
+        agv.validate(agv.Config(episodic_cell=0.01))
+
+
+def test_a_model_from_before_the_episodic_count_resumes_and_evaluates_without_it(tmp_path):
+    cfg = tiny_config(tmp_path, episodic_cell=0.0, total_timesteps=64 + 128)
+    out = agv.run(cfg, quiet=True)
+    ckpt = torch.load(os.path.join(out, "model.pt"), weights_only=True)
+    del ckpt["config"]["episodic_cell"]   # as a model.pt written before the setting was
+    torch.save(ckpt, os.path.join(out, "model.pt"))
+    with open(os.path.join(out, "config.json")) as f:
+        saved = {k: v for k, v in json.load(f).items() if k != "episodic_cell"}
+    with open(os.path.join(out, "config.json"), "w") as f:
+        json.dump(saved, f)
+    assert agv.load_policy(os.path.join(out, "model.pt"))[0].episodic_cell == 0.0
+    assert agv.main(["--resume", os.path.join(out, "model.pt"), "--total-timesteps",
+                     str(64 + 2 * 128), "--quiet"]) == 0
+    with open(os.path.join(out, "config.json")) as f:
+        assert json.load(f)["episodic_cell"] == 0.0
 
 
 def test_target_obs_agent_gives_the_target_relative_to_the_agv_in_training_and_evaluation(
         tmp_path, monkeypatch):
-    world, agent = (agv.AGVArena("simple_dynamic", 6, seed=2, target_obs=k) for k in
-                    ("world", "agent"))
+    short = dataclasses.replace(agv.SCENES["simple_dynamic"], name="short", max_steps=7)
+    world, agent = (agv.AGVArena(short, 6, seed=2, target_obs=k) for k in ("world", "agent"))
     (o_w, _), (o_a, _) = world.reset(), agent.reset()
+    rng, ends = np.random.default_rng(0), 0
     for _ in range(30):   # the same drive in both, through restarts at new targets
-        a = np.random.default_rng(len(o_w)).uniform(-1, 1, (6, 2))
+        a, goal = rng.uniform(-1, 1, (6, 2)), agent.target_positions.copy()
         o_w, *_, info_w = world.step(a)
         o_a, *_, info_a = agent.step(a)
-    pos, goal = agent.positions, agent.target_positions
-    np.testing.assert_allclose(o_a[:, [3, 5]], goal - pos, atol=1e-5)
-    np.testing.assert_allclose(o_w[:, [3, 5]], goal, atol=1e-6)
+        end, last = info_a["_final_obs"], info_a["final_obs"]
+        np.testing.assert_allclose(last[:, [3, 5]], goal - last[:, [0, 2]], atol=1e-5)
+        np.testing.assert_allclose(info_w["final_obs"][:, [3, 5]], goal, atol=1e-6)
+        ends += end.sum()
+    assert ends >= 6 * 4   # every copy ended episodes, at targets drawn anew
+    np.testing.assert_allclose(o_a[:, [3, 5]], agent.target_positions - agent.positions, atol=1e-5)
     assert np.array_equal(np.delete(o_a, [3, 5], 1), np.delete(o_w, [3, 5], 1))
     assert (o_a[:, 4] == agv.HEIGHT_Y).all()
-    # the setting reaches the arena of train(), evaluate() and the GIF's recording
+    # the setting reaches the arena of train(), evaluate(), the novelty map and the GIF
     seen = []
     real_init = agv.AGVArena.__init__
     monkeypatch.setattr(agv.AGVArena, "__init__", lambda self, *a, **kw: (
         seen.append(kw.get("target_obs", "world")), real_init(self, *a, **kw))[1])
     out = agv.run(tiny_config(tmp_path, scene="simple_dynamic", target_obs="agent"), quiet=True)
     agv.evaluate(out + "/model.pt", episodes=2)
+    agv.novelty(out + "/model.pt", grid=4)
     _, scene, recorded = agv.record_episodes(out + "/model.pt")
-    assert set(seen) == {"agent"}
-    assert tuple(recorded[0][0]["target"]) in [tuple(t) for t in scene.targets]
+    assert seen == ["agent"] * 4
+    spots = np.array(scene.targets)
+    for frame in recorded[0]:   # every frame's target is a spot, the last one's too
+        assert np.isclose(spots, frame["target"], atol=1e-4).all(1).any()
     with pytest.raises(ValueError, match="unknown target_obs 'ego'; valid: world, agent"):
         agv.validate(agv.Config(target_obs="ego"))
 
