@@ -2350,6 +2350,7 @@ def benchmark_env(scene, num_envs, decisions=300, seed=0):
 PHASES = {"env: physics": (AGVArena, "step"), "env: rays and observation": (AGVArena, "_observe"),
           "policy (line 5)": ("collect",), "predictor (lines 7-12)": ("train_predictor",),
           "PPO update (lines 17-20)": ("ppo_update",), "run files": (RunFiles, "log")}
+OTHER = "other lines (6, 13-16, count)"   # the rest of the loop, the episodic count included
 
 
 def timed_run(cfg, timed=True):
@@ -2387,7 +2388,7 @@ def timed_run(cfg, timed=True):
                 setattr(owner, name, real[phase])
         sps = read_metrics(os.path.join(out, "metrics.csv"))[-1]["sps"]
     if timed:
-        seconds["other lines (6, 13-16)"] = clock["end"] - clock["loop"] - sum(seconds.values())
+        seconds[OTHER] = clock["end"] - clock["loop"] - sum(seconds.values())
         seconds["start-up"] = clock["loop"] - begin
     return sps, seconds
 
@@ -2407,7 +2408,7 @@ def benchmark(cfg, train_steps=51_200):
           f"{iterations} in a {train_steps:,}-step run on {cfg.scene}:\n  {'phase':30s}"
           f"{'rnd_ppo':>18s}{'ppo':>18s}")
     results = [timed_run(for_algo(cfg, algo))[1] for algo in ("rnd_ppo", "ppo")]
-    phases = list(PHASES) + ["other lines (6, 13-16)"]
+    phases = list(PHASES) + [OTHER]
     for phase in phases + ["start-up"]:
         cells = []
         for seconds in results:
