@@ -119,7 +119,7 @@ class Config:
     episodic_cell: float = _setting(2.0, "side (m) of the cells of r_i's episodic count: r_i / "
                                     "sqrt(decisions in the cell this episode); 0: off", RESEARCH)
     target_obs: str = _setting("world", "obs 3:6, the target: world (the paper's), or agent: "
-                               "relative to the AGV, the same pull wherever it is", RESEARCH)
+                               "its x, z relative to the AGV's", RESEARCH)
 
     def __post_init__(self):
         for name, own in ALGO_DEFAULTS.items():
@@ -859,7 +859,8 @@ def train(cfg, start=None):
     r_e_norm = RewardNormaliser(N, gamma)
     r_i_norm = RewardNormaliser(N, cfg.gamma_i, cfg.r_i_window or math.inf)
     # (ours) r_i's episodic count: not in checkpoints, as a resumed run starts new episodes
-    episodic = EpisodicCount(N, arena.scene.side, cfg.episodic_cell) if cfg.episodic_cell else None
+    episodic = (EpisodicCount(N, arena.scene.side, cfg.episodic_cell)
+                if rnd_on and cfg.episodic_cell else None)
     state = dict(agent=agent, rnd=rnd, opt=opt, rnd_opt=rnd_opt, obs_norm=obs_norm,
                  r_e_norm=r_e_norm, r_i_norm=r_i_norm, rng=rng, arena=arena)
     if start:   # go on where a checkpoint stopped (run() has checked that it fits)
@@ -884,7 +885,7 @@ def train(cfg, start=None):
             r_i, rnd_losses = train_predictor(rnd, rnd_opt, torch.as_tensor(
                 s_next_hat, device=device), cfg.n_pre, cfg.batch_size, rng)
             r_i = r_i.reshape(T, N).cpu().numpy()
-            if cfg.episodic_cell:   # ours: a place seen again in this episode is less novel
+            if episodic:   # ours: a place seen again in this episode is less novel
                 episodic_factor = episodic.factor(batch["s_next"][..., [0, 2]], batch["done"])
                 r_i = r_i * episodic_factor
         # Lines 13-14: normalise r_i by the running std of its discounted return; r_e too
@@ -1347,7 +1348,7 @@ class RunFiles:
         the directory's model.pt, and short of total_timesteps."""
         model, free = snapshot_path(self.out, 100), ("total_timesteps", "device", "torch_threads",
                                                      "out")
-        on_disk = {**SINCE, **read_json(config)} if os.path.isfile(config) else ckpt["config"]
+        on_disk = read_config(config) if os.path.isfile(config) else ckpt["config"]
         differ = sorted(k for k in set(on_disk) | set(ckpt["config"]) if k not in free
                         and on_disk.get(k) != ckpt["config"].get(k))
         ahead = load_checkpoint(model)["global_step"] if os.path.exists(model) and \
@@ -1658,6 +1659,10 @@ def read_json(path):
     except (ValueError, UnicodeDecodeError) as e:
         raise RunError(f"{path} is damaged ({first_line(e)}); move it away") from None
     return data
+
+
+def read_config(path):   # a run's config.json, a setting it predates filled in as SINCE says
+    return {**SINCE, **read_json(path)}
 
 
 def solved_at(rows, threshold=SOLVED_RETURN):
@@ -2108,7 +2113,7 @@ def run_status(cfg):
     settings, resumable) or 'new': may a study reuse this run?"""
     out, model = run_dir(cfg), snapshot_path(run_dir(cfg), 100)
     try:
-        same = {**SINCE, **read_json(os.path.join(out, "config.json"))} == dataclasses.asdict(cfg)
+        same = read_config(os.path.join(out, "config.json")) == dataclasses.asdict(cfg)
     except (OSError, RunError):
         return "new"
     if not same or not os.path.exists(model):
