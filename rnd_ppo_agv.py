@@ -520,8 +520,7 @@ class RewardNormaliser:
 
 
 class MLP(nn.Sequential):
-    """Linear layers with orthogonal init (the PPO implementation details) and `act` between.
-    (Its forward is nn.Sequential's, called faster: mlp_forward after train().)"""
+    """Linear layers with orthogonal init (the PPO implementation details) and `act` between."""
 
     def __init__(self, sizes, act=nn.Tanh, out_gain=1.0):
         layers = []
@@ -532,7 +531,6 @@ class MLP(nn.Sequential):
             nn.init.zeros_(layer.bias)
             layers += [layer] if last else [layer, act()]
         super().__init__(*layers)
-        self.linears, self.acts = layers[::2], layers[1::2]   # lists: not registered again
 
 
 LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
@@ -989,17 +987,6 @@ class Adam:
         self.steps, self.lr = state["steps"], state["lr"]
 
 
-def mlp_forward(self, x):
-    """MLP.forward: nn.Sequential's numbers, calling torch's functions directly, without the
-    per-module call machinery that costs more than these small layers themselves."""
-    for layer, act in zip(self.linears, self.acts):   # every layer but the last
-        x = act.forward(nn.functional.linear(x, layer.weight, layer.bias))
-    return nn.functional.linear(x, self.linears[-1].weight, self.linears[-1].bias)
-
-
-MLP.forward = mlp_forward
-
-
 def numpy_policy(agent):
     """a ~ pi_theta(.|s) as a numpy function of (s, rng), on the weights as they are now: the
     decisions of line 5. A decision sees only num_envs states: for so few, torch's fixed cost
@@ -1007,7 +994,7 @@ def numpy_policy(agent):
     The same function as ActorCritic.gaussian(), rounded differently in the last bits; PPO
     takes the log-probs of the samples from torch, in one pass after collecting."""
     layers = [(layer.weight.detach().cpu().numpy().T, layer.bias.detach().cpu().numpy())
-              for layer in agent.actor.linears]
+              for layer in agent.actor if isinstance(layer, nn.Linear)]
     std = agent.std().detach().cpu().numpy()
 
     def sample(s, rng):

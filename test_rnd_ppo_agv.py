@@ -564,7 +564,7 @@ def test_line_19_s_loss_is_policy_plus_value_minus_entropy_plus_bounds_term_by_t
     cfg = agv.Config(vf_coef=0.3, ent_coef=0.07, bound_coef=0.9, clip_eps=0.2)
     agent, _ = agv.make_networks(dataclasses.replace(cfg, hidden=16))   # two value heads
     with torch.no_grad():
-        agent.actor.linears[-1].bias.fill_(1.2)   # means outside the box: a bounds penalty
+        agent.actor[-1].bias.fill_(1.2)   # means outside the box: a bounds penalty
     g = torch.Generator().manual_seed(0)
     mb = dict(s_hat=torch.randn(6, agv.OBS_DIM, generator=g), a=torch.randn(6, 2, generator=g),
               logp=torch.randn(6, generator=g) - 3, adv=torch.randn(6, generator=g),
@@ -616,7 +616,7 @@ def test_rnd_on_position_sees_only_where_the_agv_and_its_target_are():
     assert not torch.equal(rnd.r_i(s), rnd.r_i(moved))
     assert not torch.equal(rnd.r_i(s), rnd.r_i(target_moved))
     assert not torch.equal(whole.r_i(s), whole.r_i(rays_changed))   # the paper's sees them all
-    assert rnd.f.linears[0].in_features == 4 and whole.f.linears[0].in_features == agv.OBS_DIM
+    assert rnd.f[0].in_features == 4 and whole.f[0].in_features == agv.OBS_DIM
 
 
 def test_eq3_r_i_is_the_squared_norm_of_the_predictor_s_error():
@@ -697,7 +697,7 @@ def test_numpy_sampler_is_the_torch_policy():
     # the weights as they are when the sampler is made, with the std cap applied.
     agent, s = agv.ActorCritic(std_max=1.0), torch.randn(4000, agv.OBS_DIM)
     with torch.no_grad():
-        agent.actor.linears[-1].weight.mul_(100)   # a mean well away from 0
+        agent.actor[-1].weight.mul_(100)   # a mean well away from 0
         agent.log_std.copy_(torch.tensor([0.7, -1.2]))   # the first std above the cap of 1
         mu, std = agent.actor(s), agent.std()
     sample = agv.numpy_policy(agent)
@@ -928,7 +928,7 @@ def test_the_bounds_loss_brings_the_policy_mean_back_into_the_action_box_under_n
     def mean_outside(cfg, device="cpu"):
         agent, rnd = make(cfg, device)
         with torch.no_grad():
-            agent.actor.linears[-1].bias.copy_(torch.tensor([2.5, -2.5]))
+            agent.actor[-1].bias.copy_(torch.tensor([2.5, -2.5]))
         return agent, rnd
     monkeypatch.setattr(agv, "make_networks", mean_outside)
     late = {}
