@@ -13,7 +13,6 @@ Read from the top to the end of train(); each part is the paper's, in its order:
   Algorithm 1     collect (line 5), train_predictor (lines 7-12), ppo_update (lines 17-20) and
                   train(): lines 1-21 of the pseudocode, each block marked "Line k"
 What follows train() serves other purposes, each part pointed to where it is used:
-  Speed           the same numbers, faster: a flat-vector Adam, the numpy policy, ...
   Input checks    validate(), the scene checks and the flood fill that finds unreachable targets
   Run files       run(): config.json, metrics.csv, model.pt, resume, signals, the progress line
   Evaluation and figures, the study (--compare), --benchmark, --explain, the command line
@@ -230,6 +229,10 @@ def get_scene(scene):
     if scene not in SCENES:
         raise ValueError(f"unknown scene {scene!r}; valid scenes: {', '.join(SCENES)}")
     return SCENES[scene]
+
+
+def scene_from_dict(d):   # the layout a checkpoint trained on, from dataclasses.asdict(scene)
+    return check_scene(Scene(**d))
 
 
 def cast_rays(origins, angles, half, boxes, centres, radius, ray_length):
@@ -452,8 +455,23 @@ class AGVArena:
             obs = self._observe(np.arange(self.num_envs), state)
             info["final_obs"] = obs.copy()
         else:   # the finished copies restart: the obs they ended in, then their new first obs
-            info["final_obs"], obs = observe_restarts(self, idx, state)   # after train()
+            info["final_obs"], obs = self._restart(idx, state)
         return obs, reward, terminated, truncated, info
+
+    def _restart(self, idx, state):
+        """The copies idx have finished: restart them, and return (final_obs, obs), the obs
+        every copy ended the decision in, and the same with the restarted copies' first obs of
+        their new episode. One ray cast sees both: rays cost numpy's fixed cost per call more
+        than their arithmetic, so two casts would cost nearly twice one."""
+        everyone, n = np.arange(self.num_envs), self.num_envs
+        ended = state, self.headings.copy(), self.target_positions.copy()
+        self._reset_copies(idx)
+        started = self._state()[idx], self.headings[idx], self.target_positions[idx]
+        both = self._observe(np.concatenate([everyone, idx]), *map(np.concatenate,
+                                                                   zip(ended, started)))
+        obs = both[:n].copy()
+        obs[idx] = both[n:]
+        return both[:n], obs
 
 
 # =============================================================================================
@@ -533,9 +551,6 @@ class MLP(nn.Sequential):
         super().__init__(*layers)
 
 
-LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
-
-
 class ActorCritic(nn.Module):
     """pi_theta(a|s): a Gaussian over the 2 forces with a state-independent log-std; V(s), with
     `heads` = 2 a value for each reward stream, V_e(s) and V_i(s), on one shared body.
@@ -557,31 +572,15 @@ class ActorCritic(nn.Module):
         """V(s), one column per value head: (..., heads)."""
         return self.critic(s)
 
-    def gaussian(self, s):
-        """pi_theta(.|s) as (mean, log std): the log std is the same in every state, one number
-        per force, and broadcasts against the means in the two formulas below."""
-        return self.actor(s), self.capped_log_std()
-
-    def capped_log_std(self):
-        """log_std, at most log(std_max). A log_std pushed past the cap gets no gradient through
-        the clamp, so the std stays at the cap from then on."""
-        return self.log_std.clamp(max=self.log_std_max)
+    def pi(self, s):
+        """pi_theta(.|s): a Normal over the 2 forces, its mean from the actor, its std the same
+        in every state (torch.distributions.Normal: log_prob(a), entropy(), mean)."""
+        return torch.distributions.Normal(self.actor(s), self.std(), validate_args=False)
 
     def std(self):
-        """The std of each force: exp(log_std), at most std_max."""
-        return self.capped_log_std().exp()
-
-    @staticmethod
-    def log_prob(a, mu, log_std):
-        """log pi(a|s), summed over the 2 forces: log N(a; mu, std) = -((a - mu) / std)^2 / 2
-        - log std - log sqrt(2 pi), torch.distributions.Normal's formula."""
-        return (-0.5 * ((a - mu) / log_std.exp()) ** 2 - log_std - LOG_SQRT_2PI).sum(-1)
-
-    @staticmethod
-    def entropy(log_std):
-        """The entropy of pi(.|s), 0.5 + log sqrt(2 pi) + log std per force: the same in every
-        state, so no batch to average over."""
-        return (0.5 + LOG_SQRT_2PI + log_std).sum()
+        """The std of each force: exp(log_std), at most std_max. A log_std pushed past the cap
+        gets no gradient through the clamp, so the std stays at the cap from then on."""
+        return self.log_std.clamp(max=self.log_std_max).exp()
 
 
 # The observation columns RND's networks see (Config.rnd_input). "all" is the paper's: the whole
@@ -684,16 +683,16 @@ def total_loss(agent, mb, cfg):
     """Line 19's loss on a minibatch: Eq. (6)'s clipped policy loss, plus the critic's squared
     error (summed over value heads), minus an entropy bonus, plus the bounds penalty. Returns
     the loss and its terms."""
-    mu, log_std = agent.gaussian(mb["s_hat"])
-    logp = agent.log_prob(mb["a"], mu, log_std)
+    pi = agent.pi(mb["s_hat"])
+    logp = pi.log_prob(mb["a"]).sum(-1)   # of the 2 independent forces
     adv = mb["adv"]
     if cfg.adv_norm:
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
     policy_loss = ppo_loss(logp, mb["logp"], adv, cfg.clip_eps)
     value_loss = 0.5 * (agent.value(mb["s_hat"]) - mb["ret"]).pow(2).sum(-1).mean()
-    entropy = agent.entropy(log_std)
+    entropy = pi.entropy().sum(-1).mean()   # the same in every state: the std is
     loss = (policy_loss + cfg.vf_coef * value_loss - cfg.ent_coef * entropy
-            + cfg.bound_coef * bounds_loss(mu))
+            + cfg.bound_coef * bounds_loss(pi.mean))
     return loss, dict(policy_loss=policy_loss, value_loss=value_loss, entropy=entropy, logp=logp)
 
 
@@ -743,6 +742,32 @@ def learning_rate(cfg, global_step):
     return cfg.lr * (1.0 - global_step / cfg.total_timesteps if cfg.lr_decay else 1.0)
 
 
+NUMPY_ACTS = {nn.Tanh: np.tanh, nn.ReLU: lambda x: np.maximum(x, 0.0)}
+
+
+def numpy_actor(actor):
+    """The actor's mean mu(s) as a numpy function of its weights as they are now: line 5 decides
+    for N states at a time, so few that torch's fixed cost per call would be most of the time.
+    It mirrors nn.Linear and the activations in NUMPY_ACTS, and refuses any other layer, so that
+    the env is never driven by another policy than the one whose log-probs PPO takes."""
+    steps = []
+    for layer in actor:
+        if isinstance(layer, nn.Linear):
+            w, b = layer.weight.detach().cpu().numpy().T, layer.bias.detach().cpu().numpy()
+            steps.append(lambda x, w=w, b=b: x @ w + b)
+        elif type(layer) in NUMPY_ACTS:
+            steps.append(NUMPY_ACTS[type(layer)])
+        else:
+            raise TypeError(f"numpy_actor cannot mirror a {type(layer).__name__} layer: add "
+                            "it to NUMPY_ACTS, or decide in torch with agent.pi(s).sample()")
+
+    def mu(x):
+        for step in steps:
+            x = step(x)
+        return x
+    return mu
+
+
 def collect(arena, agent, obs_norm, obs, rng, T):
     """Line 5: T decisions of pi_theta in each of the arena's N copies, from `obs`. Returns T_m,
     a dict of (T, N, ...) arrays, and the observation to go on from.
@@ -756,10 +781,11 @@ def collect(arena, agent, obs_norm, obs, rng, T):
     a = np.zeros((T, N, 2), np.float32)
     r_e, terminated, truncated = np.zeros((T, N)), np.zeros((T, N), bool), np.zeros((T, N), bool)
     episodes = []   # (return, length, reached the target, target spot) of each that ended
-    pi = numpy_policy(agent)   # pi_theta as it is now, in numpy (after train(): for speed)
+    mean, std = numpy_actor(agent.actor), agent.std().detach().cpu().numpy()
     for t in range(T):
         s_hat[t] = obs_norm.normalise(obs)
-        a[t] = pi(s_hat[t], rng)                                          # a_t ~ pi_theta(.|s_t)
+        mu = mean(s_hat[t])
+        a[t] = mu + std * rng.standard_normal(mu.shape, dtype=np.float32)   # a_t ~ pi_theta(.|s_t)
         obs, r_e[t], terminated[t], truncated[t], info = arena.step(a[t])   # the env clips a_t
         s_next[t] = info["final_obs"]
         episodes += [(float(info["episode"]["r"][i]), int(info["episode"]["l"][i]),
@@ -772,8 +798,8 @@ def collect(arena, agent, obs_norm, obs, rng, T):
     # a cut by MaxStep, and with two value heads at every end: r_i's head is non-episodic).
     with torch.inference_mode():
         s_all = torch.as_tensor(s_hat.reshape(T * N, OBS_DIM), device=device)
-        mu, log_std = agent.gaussian(s_all)
-        logp = agent.log_prob(torch.as_tensor(a.reshape(T * N, 2), device=device), mu, log_std)
+        pi = agent.pi(s_all)
+        logp = pi.log_prob(torch.as_tensor(a.reshape(T * N, 2), device=device)).sum(-1)
         v = agent.value(s_all).cpu().numpy().reshape(T, N, H).astype(np.float64)
         v_last = agent.value(torch.as_tensor(obs_norm.normalise(obs), device=device)).cpu().numpy()
         v_final, ends = np.zeros((T, N, H)), done if H == 2 else truncated
@@ -783,7 +809,7 @@ def collect(arena, agent, obs_norm, obs, rng, T):
         v_next = np.where(done[..., None], v_final, np.concatenate([v[1:], v_last[None]]))
         batch = dict(s_hat=s_hat, s_next=s_next, a=a, r_e=r_e, terminated=terminated,
                      truncated=truncated, done=done, logp=logp.cpu().numpy().reshape(T, N),
-                     mu=mu, std=agent.std(), v=v, v_next=v_next, episodes=episodes)
+                     mu=pi.mean, std=agent.std(), v=v, v_next=v_next, episodes=episodes)
     return batch, obs
 
 
@@ -822,7 +848,8 @@ def ppo_update(agent, opt, data, cfg, rng):
             loss, terms = total_loss(agent, mb, cfg)
             opt.zero_grad()
             loss.backward()
-            opt.step(max_grad_norm=cfg.max_grad_norm)   # the gradient clipped, then Adam
+            nn.utils.clip_grad_norm_(agent.parameters(), cfg.max_grad_norm)
+            opt.step()
             steps.append({k: x.detach() for k, x in terms.items()} | {"logp_old": mb["logp"]})
         epochs.append(steps)
     return epochs
@@ -851,8 +878,9 @@ def train(cfg, start=None):
     # Lines 1-3: cfg holds the inputs; initialise theta (policy and critic), phi (f, fixed)
     # and phi_hat (f_hat)
     agent, rnd = make_networks(cfg, device)
-    opt = Adam(agent.parameters(), lr=cfg.lr, eps=1e-5)   # torch.optim.Adam's steps: after train()
-    rnd_opt = Adam(rnd.f_hat.parameters(), lr=cfg.rnd_lr)
+    # line 19's and line 11's Adam; fused: one kernel for all the parameters, on a CPU too
+    opt = torch.optim.Adam(agent.parameters(), lr=cfg.lr, eps=1e-5, fused=True)
+    rnd_opt = torch.optim.Adam(rnd.f_hat.parameters(), lr=cfg.rnd_lr, fused=True)
     obs_norm = RunningMeanStd(OBS_DIM)
     r_e_norm = RewardNormaliser(N, gamma)
     r_i_norm = RewardNormaliser(N, cfg.gamma_i, cfg.r_i_window or math.inf)
@@ -871,7 +899,7 @@ def train(cfg, start=None):
 
     # Line 4: for m = 1 to M, M = (total_timesteps - warm-up) / (num_envs x num_steps)
     while global_step < cfg.total_timesteps:
-        lr = opt.lr = learning_rate(cfg, global_step)
+        lr = opt.param_groups[0]["lr"] = learning_rate(cfg, global_step)
         # Line 5: collect T_m = {s_t, s_t+1, a_t, r_e_t} by running pi_theta for T decisions
         batch, obs = collect(arena, agent, obs_norm, obs, rng, T)
         # Line 6: update the observation normalisation parameters with T_m
@@ -921,104 +949,6 @@ def train(cfg, start=None):
         yield dict(batch, global_step=global_step, lr=lr, state=state, r_i=r_i,
                    episodic_factor=episodic_factor, rnd_losses=rnd_losses, r_i_hat=r_i_hat,
                    r_e_hat=r_e_hat, r=r, adv=adv, ret=ret, updates=updates)
-
-
-# =============================================================================================
-# Speed: the same numbers as the plain code, faster on small networks
-# =============================================================================================
-# Just shuttling this code away from train(). Each piece says what it replaces; the tests
-# check that it gives the same numbers (to the bit, or to float32 rounding where it says so).
-
-class Adam:
-    """Adam (Kingma and Ba, 2015), the optimiser of lines 11 and 19, as torch.optim.Adam's
-    single-tensor path computes it (the same numbers, bit for bit, on one thread), on one flat
-    vector that the parameters are views into: a step is five tensor operations, not five per
-    weight and bias, and on networks this small each operation's fixed cost is what a step
-    spends. (A first torch.optim optimiser also imports torch._dynamo: 0.8 s of start-up.)"""
-
-    def __init__(self, params, lr, betas=(0.9, 0.999), eps=1e-8):
-        self.params, self.lr, self.betas, self.eps, self.steps = list(params), lr, betas, eps, 0
-        with torch.no_grad():
-            self.flat = torch.cat([p.reshape(-1) for p in self.params])
-        for p, view in zip(self.params, self.per_parameter(self.flat)):
-            p.data = view   # p's numbers now live in flat: a step of flat moves p
-        self.m = torch.zeros_like(self.flat)   # running mean of the gradient
-        self.v = torch.zeros_like(self.flat)   # ... and of its square
-        self.g, self.denom = torch.zeros_like(self.flat), torch.zeros_like(self.flat)   # scratch
-
-    def per_parameter(self, flat):   # flat, m or v as one view per parameter, in its shape
-        return [x.view_as(p) for x, p in zip(flat.split([p.numel() for p in self.params]),
-                                             self.params)]
-
-    def zero_grad(self):
-        for p in self.params:
-            p.grad = None
-
-    @torch.no_grad()
-    def step(self, max_grad_norm=math.inf):
-        """One step on the last backward()'s gradients, first scaled down together to a norm
-        of at most max_grad_norm (clip_grad_norm_'s clip, its norm rounded otherwise)."""
-        g = torch.cat([p.grad.reshape(-1) for p in self.params], out=self.g)   # flat
-        if max_grad_norm < math.inf:
-            norm = torch.linalg.vector_norm(g)   # of all the gradients together
-            g.mul_((max_grad_norm / (norm + 1e-6)).clamp(max=1.0))
-        beta1, beta2 = self.betas
-        self.steps += 1
-        step_size = self.lr / (1 - beta1 ** self.steps)   # the bias corrections of m and v
-        v_correction = math.sqrt(1 - beta2 ** self.steps)
-        self.m.lerp_(g, 1 - beta1)
-        self.v.mul_(beta2).addcmul_(g, g, value=1 - beta2)
-        denom = torch.sqrt(self.v, out=self.denom).div_(v_correction).add_(self.eps)
-        self.flat.addcdiv_(self.m, denom, value=-step_size)
-
-    def state_dict(self):   # the moments one tensor per parameter, as torch.optim keeps them
-        return {"steps": self.steps, "lr": self.lr, "m": self.per_parameter(self.m),
-                "v": self.per_parameter(self.v)}
-
-    def load_state_dict(self, state):
-        if not isinstance(state, dict) or "m" not in state:   # e.g. torch.optim.Adam's
-            raise ValueError("its optimiser state is not this file's Adam's")
-        for mine, saved in ((self.m, state["m"]), (self.v, state["v"])):
-            mine = self.per_parameter(mine)
-            if [x.shape for x in mine] != [x.shape for x in saved]:
-                raise ValueError("its moments have other shapes than the parameters")
-            for x, y in zip(mine, saved):
-                x.copy_(y)
-        self.steps, self.lr = state["steps"], state["lr"]
-
-
-def numpy_policy(agent):
-    """a ~ pi_theta(.|s) as a numpy function of (s, rng), on the weights as they are now: the
-    decisions of line 5. A decision sees only num_envs states: for so few, torch's fixed cost
-    per call is most of the time, and each switch between torch and the numpy env slows both.
-    The same function as ActorCritic.gaussian(), rounded differently in the last bits; PPO
-    takes the log-probs of the samples from torch, in one pass after collecting."""
-    layers = [(layer.weight.detach().cpu().numpy().T, layer.bias.detach().cpu().numpy())
-              for layer in agent.actor if isinstance(layer, nn.Linear)]
-    std = agent.std().detach().cpu().numpy()
-
-    def sample(s, rng):
-        for weight, bias in layers[:-1]:
-            s = np.tanh(s @ weight + bias)
-        mu = s @ layers[-1][0] + layers[-1][1]
-        return mu + std * rng.standard_normal(mu.shape, dtype=np.float32)
-    return sample
-
-
-def observe_restarts(arena, idx, state):
-    """AGVArena.step's observations when the copies idx have finished: (final_obs, obs), the
-    obs every copy ended the decision in, and the same with the restarted copies' first obs of
-    their new episode. One ray cast sees both: rays cost numpy's fixed cost per call more than
-    their arithmetic, so two casts would cost nearly twice one."""
-    everyone, n = np.arange(arena.num_envs), arena.num_envs
-    ended = state, arena.headings.copy(), arena.target_positions.copy()
-    arena._reset_copies(idx)
-    started = arena._state()[idx], arena.headings[idx], arena.target_positions[idx]
-    both = arena._observe(np.concatenate([everyone, idx]), *map(np.concatenate,
-                                                                zip(ended, started)))
-    obs = both[:n].copy()
-    obs[idx] = both[n:]
-    return both[:n], obs
 
 
 # =============================================================================================
@@ -1459,6 +1389,10 @@ def state_of(part):
                 "count": float(part.count)}
     if hasattr(part, "rms"):   # a RewardNormaliser
         return {"ret": torch.as_tensor(part.ret), "rms": state_of(part.rms)}
+    if isinstance(part, torch.optim.Optimizer):   # its betas a list: plain types only
+        state = part.state_dict()
+        return dict(state, param_groups=[dict(g, betas=list(g["betas"]))
+                                         for g in state["param_groups"]])
     return part.state_dict()
 
 
@@ -1474,6 +1408,18 @@ def load_state(part, state):
             raise ValueError(f"{tuple(state['ret'].shape)} returns, not {part.ret.shape}")
         part.ret = state["ret"].numpy()
         load_state(part.rms, state["rms"])
+    elif isinstance(part, torch.optim.Optimizer):
+        params = part.param_groups[0]["params"]
+        if isinstance(state, dict) and "m" in state:   # a model.pt of this file's flat Adam
+            state = dict(part.state_dict(), state={i: dict(
+                step=torch.tensor(float(state["steps"])), exp_avg=m, exp_avg_sq=v)
+                for i, (m, v) in enumerate(zip(state["m"], state["v"]))})
+        moments = state["state"].values()
+        if len(moments) not in (0, len(params)) or any(
+                m[k].shape != p.shape for m, p in zip(moments, params)
+                for k in ("exp_avg", "exp_avg_sq")):
+            raise ValueError("its moments have other shapes than the parameters")
+        part.load_state_dict(state)
     else:
         part.load_state_dict(state)
 
@@ -1568,8 +1514,9 @@ def load_checkpoint(path, device="cpu", fit=False):
                        f"({' '.join(first_line(e).split())})") from None
     if fit:
         agent, rnd = make_networks(cfg)
-        parts = dict(agent=agent, rnd=rnd, opt=Adam(agent.parameters(), 0.0),
-                     rnd_opt=Adam(rnd.f_hat.parameters(), 0.0), obs_norm=RunningMeanStd(OBS_DIM),
+        parts = dict(agent=agent, rnd=rnd, opt=torch.optim.Adam(agent.parameters()),
+                     rnd_opt=torch.optim.Adam(rnd.f_hat.parameters()),
+                     obs_norm=RunningMeanStd(OBS_DIM),
                      r_e_norm=RewardNormaliser(cfg.num_envs, 0.0),
                      r_i_norm=RewardNormaliser(cfg.num_envs, 0.0))
         for name, part in parts.items():
@@ -1597,10 +1544,6 @@ def resume_dir(cfg, resume):
         raise ValueError(f"--resume goes on in {where!r}, where its model.pt lies; "
                          f"drop --out {cfg.out!r}")
     return cfg.out or where
-
-
-def scene_from_dict(d):   # the layout a checkpoint trained on, from dataclasses.asdict(scene)
-    return check_scene(Scene(**d))
 
 
 def metrics_columns(scene):

@@ -16,6 +16,7 @@ import numpy as np
 import pymunk
 import pytest
 import torch
+from torch import nn
 
 import rnd_ppo_agv as agv
 
@@ -572,11 +573,13 @@ def test_line_19_s_loss_is_policy_plus_value_minus_entropy_plus_bounds_term_by_t
     loss, terms = agv.total_loss(agent, mb, cfg)
     with torch.no_grad():
         mu, std = agent.actor(mb["s_hat"]), agent.std()
-        logp = torch.distributions.Normal(mu, std).log_prob(mb["a"]).sum(-1)
+        # the Gaussian's log-density and entropy written out (the code takes torch's Normal)
+        logp = (-0.5 * ((mb["a"] - mu) / std) ** 2 - std.log() - 0.5 * math.log(2 * math.pi)
+                ).sum(-1)
         ratio = (logp - mb["logp"]).exp()
         policy = -torch.minimum(ratio * mb["adv"], ratio.clamp(0.8, 1.2) * mb["adv"]).mean()
         value = 0.5 * ((agent.critic(mb["s_hat"]) - mb["ret"]) ** 2).sum(1).mean()   # heads
-        entropy = torch.distributions.Normal(mu[0], std).entropy().sum()
+        entropy = (0.5 + 0.5 * math.log(2 * math.pi) + std.log()).sum()
         bounds = ((mu.abs() - 1).clamp(min=0) ** 2).sum(1).mean()
     assert bounds > 0
     for name, by_hand in (("policy_loss", policy), ("value_loss", value), ("entropy", entropy)):
@@ -678,39 +681,38 @@ def test_reward_normaliser_divides_by_the_std_of_discounted_returns():
     np.testing.assert_allclose(out, r / np.std(returns), rtol=1e-3)
 
 
-def test_policy_samples_are_stored_unclipped_with_normal_s_log_prob():
-    agent, s = agv.ActorCritic(hidden=16), torch.randn(500, agv.OBS_DIM)
-    with torch.no_grad():
-        agent.log_std.copy_(torch.tensor([1.0, -0.5]))   # wide noise: many samples fall
-        a = torch.as_tensor(agv.numpy_policy(agent)(s.numpy(), np.random.default_rng(0)))  # off [-1, 1]
-        normal = torch.distributions.Normal(agent.actor(s), agent.log_std.exp())
-        mu, log_std = agent.gaussian(s)
-        logp = agent.log_prob(a, mu, log_std)
-    assert (a.abs() > 1).any()
-    # the formulas written out are torch's, to float32 rounding
-    torch.testing.assert_close(logp, normal.log_prob(a).sum(-1), rtol=1e-6, atol=1e-5)
-    torch.testing.assert_close(agent.entropy(log_std), normal.entropy().sum(-1).mean())
+def test_numpy_actor_is_the_torch_actor_and_refuses_a_layer_it_cannot_mirror():
+    # Line 5 decides in numpy (numpy_actor): the actor's own mean, to float32 rounding, read
+    # from whatever layers the actor holds; a layer it has no numpy twin for is refused.
+    torch.manual_seed(0)
+    s = torch.randn(4000, agv.OBS_DIM)
+    for act in (nn.Tanh, nn.ReLU):
+        actor = agv.MLP([agv.OBS_DIM, 32, 32, 2], act=act)
+        with torch.no_grad():
+            actor[-1].weight.mul_(100)   # a mean well away from 0
+            np.testing.assert_allclose(agv.numpy_actor(actor)(s.numpy()), actor(s).numpy(),
+                                       rtol=1e-4, atol=1e-4)
+    with pytest.raises(TypeError, match="cannot mirror a LayerNorm"):
+        agv.numpy_actor(nn.Sequential(nn.Linear(agv.OBS_DIM, 8), nn.LayerNorm(8)))
 
 
-def test_numpy_sampler_is_the_torch_policy():
-    # Line 5 decides in numpy: the same Gaussian as gaussian()'s (to float32 rounding), on
-    # the weights as they are when the sampler is made, with the std cap applied.
-    agent, s = agv.ActorCritic(std_max=1.0), torch.randn(4000, agv.OBS_DIM)
+def test_line_5_stores_the_unclipped_sample_of_the_capped_std_and_its_log_prob(tmp_path):
+    # Eq. (5)'s ratio needs the action the policy drew: samples outside [-1, 1] are stored as
+    # drawn (the env clips its copy), with the std cap applied and torch's log-prob of them.
+    agent, _ = agv.make_networks(agv.Config(std_max=1.0))
     with torch.no_grad():
-        agent.actor[-1].weight.mul_(100)   # a mean well away from 0
         agent.log_std.copy_(torch.tensor([0.7, -1.2]))   # the first std above the cap of 1
-        mu, std = agent.actor(s), agent.std()
-    sample = agv.numpy_policy(agent)
-
-    class NoNoise:
-        def standard_normal(self, shape, dtype):
-            return np.zeros(shape, dtype)
-    np.testing.assert_allclose(sample(s.numpy(), NoNoise()), mu.numpy(), rtol=1e-5, atol=1e-5)
-    a = sample(s.numpy(), np.random.default_rng(1))
-    assert a.dtype == np.float32 and a.shape == (4000, 2)
-    z = (a - mu.numpy()) / std.numpy()   # standard normal if the std is the capped one
-    assert np.all(np.abs(z.mean(0)) < 0.05) and np.all(np.abs(z.std(0) - 1) < 0.05)
-    np.testing.assert_allclose(std.numpy(), [1.0, math.exp(-1.2)], rtol=1e-6)
+    arena, obs_norm = agv.AGVArena("simple_static", 16, seed=0), agv.RunningMeanStd(agv.OBS_DIM)
+    batch, _ = agv.collect(arena, agent, obs_norm, arena.reset()[0], np.random.default_rng(0), 64)
+    a = torch.as_tensor(batch["a"].reshape(-1, 2))
+    with torch.no_grad():
+        mu = agent.actor(torch.as_tensor(batch["s_hat"].reshape(-1, agv.OBS_DIM)))
+    assert (a.abs() > 1).any()
+    z = (a - mu) / torch.tensor([1.0, math.exp(-1.2)])   # standard normal if the std is capped
+    assert (z.mean(0).abs() < 0.1).all() and ((z.std(0) - 1).abs() < 0.1).all()
+    logp = torch.distributions.Normal(mu, torch.tensor([1.0, math.exp(-1.2)])).log_prob(a).sum(-1)
+    torch.testing.assert_close(torch.as_tensor(batch["logp"].reshape(-1)), logp, rtol=1e-5,
+                               atol=1e-5)
 
 
 def test_checkpoint_holds_exactly_what_training_ended_with(tmp_path, monkeypatch):
@@ -733,12 +735,12 @@ def test_checkpoint_holds_exactly_what_training_ended_with(tmp_path, monkeypatch
     ckpt = torch.load(os.path.join(out, "model.pt"), weights_only=True)
     assert ckpt["global_step"] == 64 + 2 * 128
     for name in ("opt", "rnd_opt"):   # the optimisers' moments too, for --resume
-        assert ckpt[name]["steps"] == live[name].steps > 0
-        for moment in ("m", "v"):
-            trained = live[name].state_dict()[moment]
-            assert len(ckpt[name][moment]) == len(trained) > 0
-            for saved, now in zip(ckpt[name][moment], trained):
-                assert torch.equal(saved, now)
+        trained = list(live[name].state_dict()["state"].values())
+        saved = list(ckpt[name]["state"].values())
+        assert len(saved) == len(trained) > 0 and saved[0]["step"] == trained[0]["step"] > 0
+        for x, y in zip(saved, trained):
+            assert torch.equal(x["exp_avg"], y["exp_avg"])
+            assert torch.equal(x["exp_avg_sq"], y["exp_avg_sq"])
     e1, e2 = (agv.evaluate(os.path.join(out, "model.pt"), episodes=3) for _ in range(2))
     for p1, p2 in zip(e1["paths"], e2["paths"]):
         np.testing.assert_array_equal(p1, p2)
@@ -754,7 +756,8 @@ def test_resume_continues_the_step_count_optimiser_and_normalisers(tmp_path):
     rows = agv.read_metrics(os.path.join(out, "metrics.csv"))
     assert [r["global_step"] for r in rows] == [64 + k * 128 for k in range(1, 5)]
     assert second["global_step"] == 64 + 4 * 128
-    assert second["opt"]["steps"] == first["opt"]["steps"] + 2 * cfg.epochs * 2   # 2 per epoch
+    step = lambda ckpt: ckpt["opt"]["state"][0]["step"].item()   # Adam's step count
+    assert step(second) == step(first) + 2 * cfg.epochs * 2   # 2 minibatches per epoch
     assert second["obs_norm"]["count"] == pytest.approx(first["obs_norm"]["count"] + 2 * 128)
 
 
@@ -837,61 +840,24 @@ def test_gamma_i_discounts_r_i_and_gamma_r_e(heads, tmp_path, monkeypatch):
     assert gammas == ([0.999] if heads == 1 else [0.999, 0.9])
 
 
-def test_our_adam_takes_torch_s_steps_bit_for_bit_and_clips_as_torch_does():
-    """The Adam written out in the file takes the steps torch.optim.Adam (single-tensor) takes,
-    bit for bit, with a learning rate that changes between steps as --lr-decay's schedule does;
-    and it clips the gradient as torch.nn.utils.clip_grad_norm_ does, to rounding (with
-    gradients small enough to pass and large enough to be scaled down). On one torch thread,
-    as train() runs: on two, torch's elementwise kernels split a tensor between the threads and
-    now and then round the second half differently from one call to the next (measured: 3 of 12
-    fresh processes), whichever Adam makes the calls."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        check_adam_steps()
-    finally:
-        torch.set_num_threads(threads)
+def test_lines_11_and_19_are_torch_s_adam_and_line_19_clips_the_gradient_norm(monkeypatch):
+    made, clips = [], []
+    real_adam, real_clip = torch.optim.Adam, torch.nn.utils.clip_grad_norm_
 
+    def adam(params, **kw):
+        made.append(kw)
+        return real_adam(params, **kw)
 
-def check_adam_steps():
-    torch.manual_seed(0)
-    shapes = [p.shape for p in agv.ActorCritic(heads=2).parameters()]   # train()'s theta
-    ours = [torch.randn(s, requires_grad=True) for s in shapes]
-    theirs = [p.detach().clone().requires_grad_() for p in ours]
-    opt, ref = agv.Adam(ours, lr=3e-4, eps=1e-5), torch.optim.Adam(theirs, lr=3e-4, eps=1e-5,
-                                                                    foreach=False)
-    clipped = 0
-    for step in range(50):
-        grads = [torch.randn(s) * 10.0 ** (step % 5 - 3) for s in shapes]
-        opt.lr = ref.param_groups[0]["lr"] = 3e-4 * (1 - step / 50)
-        opt.zero_grad()
-        ref.zero_grad()
-        for p, q, g in zip(ours, theirs, grads):
-            p.grad, q.grad = g.clone(), g.clone()
-        max_norm = 0.5 if step >= 25 else math.inf   # the second half with PPO's clipping
-        if max_norm < math.inf:
-            clipped += torch.nn.utils.clip_grad_norm_(theirs, max_norm).item() > max_norm
-        opt.step(max_grad_norm=max_norm)
-        ref.step()
-        m, v = opt.per_parameter(opt.m), opt.per_parameter(opt.v)
-        for p, q, m_p, v_p in zip(ours, theirs, m, v):   # the moments show the clipped gradient
-            if max_norm == math.inf:   # torch's steps, bit for bit
-                assert torch.equal(p, q) and torch.equal(m_p, ref.state[q]["exp_avg"]) and \
-                    torch.equal(v_p, ref.state[q]["exp_avg_sq"]), step
-            else:   # clipped: our norm is of the flat gradient, torch's summed per tensor first
-                for x, y in ((p, q), (m_p, ref.state[q]["exp_avg"]),
-                             (v_p, ref.state[q]["exp_avg_sq"])):
-                    torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-8, msg=f"step {step}")
-    assert 0 < clipped < 25   # both cases met: scaled down, and passed unchanged
-    # the parameters live in one flat vector: a step of it is a step of each of them
-    assert all(p.data_ptr() == view.data_ptr() for p, view in
-               zip(ours, opt.per_parameter(opt.flat)))
-    assert all(p.grad is None for p in (opt.zero_grad() or ours))
-    restored = agv.Adam([p.detach().clone().requires_grad_() for p in ours], lr=1.0)
-    restored.load_state_dict(opt.state_dict())
-    assert restored.steps == 50 and restored.lr == opt.lr
-    assert torch.equal(restored.m, opt.m) and torch.equal(restored.v, opt.v)
-    assert [x.shape for x in opt.state_dict()["v"]] == [torch.Size(s) for s in shapes]
+    def clip(params, max_norm, **kw):
+        clips.append(max_norm)
+        return real_clip(params, max_norm, **kw)
+    monkeypatch.setattr(torch.optim, "Adam", adam)
+    monkeypatch.setattr(torch.nn.utils, "clip_grad_norm_", clip)
+    cfg = agv.Config(lr=2e-4, rnd_lr=7e-4, max_grad_norm=0.3, num_envs=4, num_steps=32,
+                     batch_size=64, warmup_steps=0, total_timesteps=128)
+    next(agv.train(cfg))
+    assert [kw["lr"] for kw in made] == [2e-4, 7e-4] and made[0]["eps"] == 1e-5
+    assert clips == [0.3] * 6   # E = 3 epochs x 2 minibatches; the predictor is not clipped
 
 
 def test_bounds_loss_is_zero_inside_the_action_box_and_pulls_the_mean_back():
@@ -908,7 +874,7 @@ def test_std_max_caps_the_policy_noise_and_the_entropy_bonus_cannot_pass_it():
     for agent in (free, capped):
         with torch.no_grad():
             agent.log_std.copy_(torch.tensor([-0.5, 0.5]))   # std 0.61 and 1.65
-        agent.entropy(agent.gaussian(s)[1]).backward()
+        agent.pi(s).entropy().sum(-1).mean().backward()
     np.testing.assert_allclose(free.std().detach(), np.exp([-0.5, 0.5]), rtol=1e-6)
     np.testing.assert_allclose(capped.std().detach(), [np.exp(-0.5), 1.0], rtol=1e-6)
     np.testing.assert_allclose(free.log_std.grad, [1.0, 1.0])   # d entropy / d log_std
@@ -1004,7 +970,9 @@ def test_lines_7_to_12_take_r_i_on_s_t_plus_1_then_n_pre_predictor_steps(tmp_pat
     np.testing.assert_allclose(record["r_i"], on_next.numpy() * record["episodic_factor"], rtol=1e-5)
     for n_pre in (1, 3):
         record = next(agv.train(tiny_config(tmp_path, n_pre=n_pre)))
-        assert record["state"]["rnd_opt"].steps == len(record["rnd_losses"]) == n_pre
+        adam = record["state"]["rnd_opt"]   # its step count, on any of its parameters
+        steps = adam.state[adam.param_groups[0]["params"][0]]["step"].item()
+        assert steps == len(record["rnd_losses"]) == n_pre
 
 
 def test_line_15_weighs_r_e_hat_by_alpha_and_r_i_hat_by_beta_and_line_16_uses_it(tmp_path):
@@ -1267,8 +1235,9 @@ def test_a_nan_mid_iteration_saves_the_finished_iteration_not_the_half_updated_w
         for name, x in reference[part].items():
             assert torch.equal(saved[part][name], x), (part, name)
     for part in ("opt", "rnd_opt"):
-        for key in ("m", "v"):
-            assert all(map(torch.equal, saved[part][key], reference[part][key])), (part, key)
+        for k, moments in reference[part]["state"].items():
+            for key, x in moments.items():   # step, exp_avg, exp_avg_sq
+                assert torch.equal(saved[part]["state"][k][key], x), (part, k, key)
 
 
 def test_atomic_write_keeps_the_previous_file_on_a_crash(tmp_path):
@@ -1666,20 +1635,33 @@ def test_a_bad_model_file_gets_one_line_for_eval_and_resume(kind, finished_run, 
     assert sorted(os.listdir(tmp_path)) == ["model.pt"]   # nothing written beside it
 
 
-def test_a_model_of_torch_s_adam_evaluates_and_refuses_to_resume_in_one_line(finished_run,
-                                                                             tmp_path, capsys):
-    """A model.pt from before the written-out Adam holds torch.optim.Adam's state: it still
-    evaluates, and --resume says in one line why it cannot go on, writing nothing."""
-    ckpt = torch.load(finished_run / "model.pt", weights_only=True)
+def test_a_model_of_the_flat_adam_resumes_its_moments_converted_and_evaluates(finished_run,
+                                                                              tmp_path):
+    """A model.pt from before torch.optim.Adam holds this file's own flat Adam (steps, lr, and
+    the moments m and v, one tensor per parameter): it evaluates, and it resumes with the
+    moments and the step count as torch.optim.Adam's state."""
+    run = copy_run(finished_run, tmp_path / "old")
+    ckpt = torch.load(run / "model.pt", weights_only=True)
+    old = {}
+    for name in ("opt", "rnd_opt"):
+        moments = list(ckpt[name]["state"].values())
+        old[name] = {"steps": int(moments[0]["step"]), "lr": ckpt[name]["param_groups"][0]["lr"],
+                     "m": [m["exp_avg"] for m in moments], "v": [m["exp_avg_sq"] for m in moments]}
+    torch.save({**ckpt, **old}, run / "model.pt")
     agent, _ = agv.make_networks(agv.Config(**ckpt["config"]))
-    path = tmp_path / "model.pt"
-    torch.save({**ckpt, "opt": torch.optim.Adam(agent.parameters()).state_dict()}, path)
-    assert agv.main(["--eval", str(path), "--episodes", "1"]) == 0
-    capsys.readouterr()
-    assert agv.main(["--resume", str(path), "--total-timesteps", "5000"]) == 1
-    assert "not this file's Adam" in one_error_line(capsys)
-    assert sorted(os.listdir(tmp_path)) == ["model.pt"]
-
+    opt = torch.optim.Adam(agent.parameters(), fused=True)
+    agv.load_state(opt, old["opt"])
+    for p, m, v in zip(agent.parameters(), old["opt"]["m"], old["opt"]["v"]):
+        state = opt.state[p]
+        assert torch.equal(state["exp_avg"], m) and torch.equal(state["exp_avg_sq"], v)
+        assert state["step"].item() == old["opt"]["steps"] > 0
+    assert agv.main(["--eval", str(run / "model.pt"), "--episodes", "1"]) == 0
+    total = ckpt["global_step"] + 128
+    assert agv.main(["--resume", str(run / "model.pt"), "--total-timesteps", str(total),
+                     "--quiet"]) == 0
+    assert torch.load(run / "model.pt", weights_only=True)["global_step"] == total
+    with pytest.raises(ValueError, match="other shapes"):   # moments of another network
+        agv.load_state(opt, dict(old["opt"], m=old["opt"]["m"][::-1]))
 
 def test_a_bad_place_gets_one_line(tmp_path, capsys, monkeypatch):
     (tmp_path / "afile").write_text("x")
