@@ -57,66 +57,111 @@ def _setting(default, help, group="Algorithm 1's hyper-parameters"):
     return dataclasses.field(default=default, metadata={"help": help, "group": group})
 
 
-COMMON, RESEARCH = "common settings", "research switches (beyond the paper; README: the defaults)"
-# The two settings that each algorithm does best with at its own value (README: how the
-# defaults were chosen). Config fills them in from here when they are not given.
-ALGO_DEFAULTS = {"gamma": {"rnd_ppo": 0.999, "ppo": 0.99},   # RND-PPO's r_e looks far ahead
-                 "std_max": {"rnd_ppo": 1.0, "ppo": 0.0}}    # PPO explores by noise alone
+COMMON = "common settings"
+HYPER = "Algorithm 1's hyper-parameters (the paper gives no values)"
+DIFFER = "where we differ from Algorithm 1 (README: What differs from the paper)"
+RESEARCH = "research switches (beyond the paper)"
+# The arms: the PPO baseline, the paper's RND-PPO, and RND-PPO with an episodic count on r_i,
+# an idea from another paper (NGU) that goes beyond this one: an arm of its own.
+ALGOS = ("ppo", "rnd_ppo", "rnd_ppo_count")
+RND_ALGOS = ("rnd_ppo", "rnd_ppo_count")   # the arms with a curiosity (beta, f_hat, r_i)
+ALGO_LABELS = {"ppo": "PPO", "rnd_ppo": "RND-PPO",
+               "rnd_ppo_count": "RND-PPO + episodic count (beyond the paper)"}
+# The settings an arm has of its own (README: how the defaults were chosen). Config fills them
+# in from here when they are not given.
+ALGO_DEFAULTS = {"gamma": {"ppo": 0.99, "rnd_ppo": 0.999, "rnd_ppo_count": 0.999},
+                 "std_max": {"ppo": 0.0, "rnd_ppo": 1.0, "rnd_ppo_count": 1.0},
+                 "episodic_cell": {"ppo": 0.0, "rnd_ppo": 0.0, "rnd_ppo_count": 2.0}}
+
+
+def _setting(default, help, group=HYPER):
+    return dataclasses.field(default=default, metadata={"help": help, "group": group})
 
 
 @dataclasses.dataclass
 class Config:
     """Every setting of a run. Each field is also a command-line flag (num_envs -> --num-envs).
-    gamma and std_max, when not given, are the algorithm's own (ALGO_DEFAULTS); build a new
-    Config to change the algorithm, since dataclasses.replace keeps the filled-in values."""
-    scene: str = _setting("simple_static", "warehouse layout, a name in SCENES", COMMON)
-    algo: str = _setting("rnd_ppo", "rnd_ppo, or ppo: the same loop with beta = 0 and no "
-                         "predictor", COMMON)
+    gamma, std_max and episodic_cell, when not given, are the arm's own (ALGO_DEFAULTS); build
+    a new Config to change the arm, since dataclasses.replace keeps the filled-in values."""
+    scene: str = _setting("simple_static", "warehouse layout, a name in SCENES (start, targets, "
+                          "MaxStep, reward and sensors: the paper's; shelves: ours)", COMMON)
+    algo: str = _setting("rnd_ppo", "rnd_ppo: the paper's RND-PPO; ppo: the baseline, the same "
+                         "loop without r_i (beta 0, f_hat untrained) with one value head, its "
+                         "own gamma 0.99 and no std cap; rnd_ppo_count: RND-PPO with r_i "
+                         "divided by an episodic count (beyond the paper)", COMMON)
     seed: int = _setting(1, "seeds torch, numpy and the arena", COMMON)
-    total_timesteps: int = _setting(300_000, "training length in decisions, summed over envs",
-                                    COMMON)
+    total_timesteps: int = _setting(300_000, "training length in decisions, summed over envs "
+                                    "(the paper's budget: 1M)", COMMON)
     out: str = _setting("", "run directory", COMMON)
     device: str = _setting("auto", "auto, cpu or cuda", COMMON)
     torch_threads: int = _setting(1, "torch CPU threads (small MLPs run fastest on 1)", COMMON)
-    num_envs: int = _setting(16, "arena copies stepped together (N)")
-    num_steps: int = _setting(64, "decisions per env per iteration (T): T_m holds N x T")
-    alpha: float = _setting(1.0, "alpha, the weight of r_e_hat (line 15)")
-    beta: float = _setting(2.0, "beta, the weight of r_i_hat (line 15)")
-    n_pre: int = _setting(4, "N_pre, predictor steps per iteration (lines 7-12)")
-    epochs: int = _setting(3, "E, PPO epochs over T_m per iteration (line 17)")
-    batch_size: int = _setting(256, "B, the minibatch size of PPO and the predictor")
-    clip_eps: float = _setting(0.2, "epsilon of Eq. (6)")
-    gamma: float = _setting(None, "discount of r_e (of r with one value head)")
-    gamma_i: float = _setting(0.99, "discount of r_i (line 13, and r_i's value head)")
-    gae_lambda: float = _setting(0.95, "GAE lambda (Eq. 4 is lambda = 1)")
-    lr: float = _setting(3e-4, "Adam step size of policy and critic (line 19)")
-    rnd_lr: float = _setting(1e-3, "Adam step size of the predictor f_hat (line 11)")
-    ent_coef: float = _setting(0.01, "weight of the entropy bonus (line 19)")
-    vf_coef: float = _setting(0.5, "weight of the critic's squared error (line 19)")
-    max_grad_norm: float = _setting(0.5, "gradient norm clip of each PPO step")
-    hidden: int = _setting(128, "units per hidden layer of policy and critic")
-    layers: int = _setting(2, "hidden layers of policy and critic")
-    rnd_hidden: int = _setting(64, "units per hidden layer of f and f_hat")
-    rnd_k: int = _setting(64, "k, the output size of f and f_hat (Eq. 3)")
+    num_envs: int = _setting(16, "N, arena copies stepped together (not in the paper; "
+                             "ML-Agents' buffer: 10240 decisions per update)")
+    num_steps: int = _setting(64, "T, decisions per env per iteration: T_m holds N x T (not "
+                              "in the paper; ML-Agents' time horizon: 64)")
+    alpha: float = _setting(1.0, "alpha, the weight of r_e_hat on line 15 (not in the paper; "
+                            "ML-Agents' extrinsic strength: 1)")
+    beta: float = _setting(2.0, "beta, the weight of r_i_hat on line 15 (not in the paper; "
+                           "ML-Agents' RND strength: 0.01, on r_i not normalised)")
+    n_pre: int = _setting(4, "N_pre, predictor steps per iteration, lines 7-12 (not in the "
+                          "paper; ML-Agents: one on each PPO minibatch)")
+    epochs: int = _setting(3, "E, PPO epochs over T_m per iteration, line 17 (not in the "
+                           "paper; ML-Agents' default: 3)")
+    batch_size: int = _setting(256, "B, the minibatch of PPO and the predictor (not in the "
+                               "paper; ML-Agents' default: 1024)")
+    clip_eps: float = _setting(0.2, "epsilon of Eq. (6) (not in the paper; ML-Agents' "
+                               "default: 0.2)")
+    gamma: float = _setting(None, "discount of r_e, or of r with one value head (not in the "
+                            "paper; ML-Agents' default: 0.99)")
+    gamma_i: float = _setting(0.99, "discount of r_i, line 13 and r_i's value head (not in the "
+                              "paper; ML-Agents' RND default: 0.99)")
+    gae_lambda: float = _setting(0.95, "GAE lambda; Eq. (4) is lambda = 1 (not in the paper; "
+                                 "ML-Agents' default: 0.95)")
+    lr: float = _setting(3e-4, "Adam step size of policy and critic, line 19 (not in the "
+                         "paper; ML-Agents' default: 3e-4)")
+    rnd_lr: float = _setting(1e-3, "Adam step size of the predictor f_hat, line 11 (not in "
+                             "the paper; ML-Agents' RND default: 1e-4)")
+    ent_coef: float = _setting(0.01, "weight of the entropy bonus on line 19 (not in the paper; "
+                               "ML-Agents' default: 5e-3)")
+    vf_coef: float = _setting(0.5, "weight of the critic's squared error on line 19 (not in "
+                              "the paper)")
+    max_grad_norm: float = _setting(0.5, "gradient norm clip of each PPO step (not in the "
+                                    "paper)")
+    hidden: int = _setting(128, "units per hidden layer of policy and critic (not in the "
+                           "paper; ML-Agents' default: 128)")
+    layers: int = _setting(2, "hidden layers of policy and critic (not in the paper; "
+                           "ML-Agents' default: 2)")
+    rnd_hidden: int = _setting(64, "units per hidden layer of f and f_hat (not in the paper; "
+                               "ML-Agents' RND default: 64)")
+    rnd_k: int = _setting(64, "k, the output size of f and f_hat, Eq. (3) (not in the paper; "
+                          "ML-Agents' RND default: 64)")
+    decision_period: int = _setting(5, "physics steps of 0.02 s per decision, the action held "
+                                    "(not in the paper; ML-Agents' DecisionRequester "
+                                    "default: 5)", DIFFER)
     warmup_steps: int = _setting(2048, "random decisions that warm up the observation "
-                                 "normaliser")
-    value_heads: int = _setting(2, "2: a value head per reward (RND's way); 1: one critic "
-                                "for r (the paper's text); ppo has 1", RESEARCH)
-    std_max: float = _setting(None, "cap on the policy's std, 0: none", RESEARCH)
+                                 "normaliser (RND's recipe; not in the paper)", DIFFER)
+    value_heads: int = _setting(2, "2: a value head per reward (ML-Agents' way); 1: one critic "
+                                "on r (the paper's text); ppo has 1", DIFFER)
+    std_max: float = _setting(None, "cap on the policy's std, 0: none (the paper's); a clamp: "
+                              "a std pushed above it stays at it", DIFFER)
     bound_coef: float = _setting(0.5, "weight of a penalty on the policy's mean outside "
-                                 "[-1, 1]", RESEARCH)
+                                 "[-1, 1]; 0: none (the paper's)", DIFFER)
     r_i_window: int = _setting(10240, "line 13's statistics over about this many returns; "
-                               "0: all", RESEARCH)
-    norm_r_e: bool = _setting(False, "line 14: normalise r_e, as r_i (by its return's std)",
+                               "0: all (RND's recipe)", DIFFER)
+    norm_r_e: bool = _setting(False, "normalise r_e as line 14 does (the paper's); off: r_e as "
+                              "Eq. (2) gives it (ML-Agents' way)", DIFFER)
+    adv_norm: bool = _setting(False, "normalise each minibatch's advantages (the PPO "
+                              "implementation details; not in the paper)", RESEARCH)
+    lr_decay: bool = _setting(False, "decay the step sizes linearly to 0 (not in the paper; "
+                              "ML-Agents' default)", DIFFER)
+    episodic_cell: float = _setting(None, "side (m) of the cells of r_i's episodic count: r_i "
+                                    "/ sqrt(decisions in the cell this episode); 0: off "
+                                    "(rnd_ppo_count: 2)", RESEARCH)
+    rnd_input: str = _setting("all", "what f and f_hat see: all (the paper's), or position",
                               RESEARCH)
-    adv_norm: bool = _setting(False, "normalise each minibatch's advantages", RESEARCH)
-    lr_decay: bool = _setting(False, "decay the policy's step size linearly to 0", RESEARCH)
-    rnd_input: str = _setting("all", "what f and f_hat see: all, or position", RESEARCH)
     rnd_target_scale: float = _setting(1.0, "weight of the target's x, z in what f and f_hat "
                                        "see: above 1, novel means new with this target",
                                        RESEARCH)
-    episodic_cell: float = _setting(2.0, "side (m) of the cells of r_i's episodic count: r_i / "
-                                    "sqrt(decisions in the cell this episode); 0: off", RESEARCH)
     target_obs: str = _setting("world", "obs 3:6, the target: world (the paper's), or agent: "
                                "its x, z relative to the AGV's", RESEARCH)
 
@@ -138,7 +183,8 @@ AGV_MASS = 1.0            # ML-Agents' RollerBall agent
 FORCE_MAX = 10.0          # N; action 1.0 = RollerBall's force multiplier 10
 TOP_SPEED = 4.0           # m/s reached under a full, held force (set through the damping below)
 PHYSICS_DT = 0.02         # s; Unity's fixed time step
-DECISION_PERIOD = 5       # physics steps per decision, action held (ML-Agents DecisionRequester)
+DECISION_PERIOD = 5       # physics steps per decision, action held (ML-Agents DecisionRequester's
+                          # default; the paper gives none: README, What differs from the paper)
 # Linear damping: pymunk multiplies velocities by DAMPING**dt each step, then adds F/m*dt.
 # At top speed the two balance: v = v*DAMPING**dt + F/m*dt  =>  DAMPING**dt = 1 - F*dt/(m*v).
 DAMPING = (1.0 - FORCE_MAX * PHYSICS_DT / (AGV_MASS * TOP_SPEED)) ** (1.0 / PHYSICS_DT)
@@ -280,7 +326,7 @@ class AGVArena:
     """`num_envs` independent copies of one scene, stepped together (Gymnasium vector API).
 
     All copies share one pymunk Space, side by side and far enough apart that they never touch,
-    so one `space.step` advances them all. Each decision holds the action for DECISION_PERIOD
+    so one `space.step` advances them all. Each decision holds the action for `decision_period`
     physics steps of PHYSICS_DT seconds, as ML-Agents' DecisionRequester does.
 
     Action: (num_envs, 2) floats, force along x and z as a fraction of FORCE_MAX; values outside
@@ -306,12 +352,16 @@ class AGVArena:
     RecordEpisodeStatistics.
     """
 
-    def __init__(self, scene, num_envs=1, seed=None, target_obs="world"):
+    def __init__(self, scene, num_envs=1, seed=None, target_obs="world",
+                 decision_period=DECISION_PERIOD):
         if int(num_envs) != num_envs or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
         if target_obs not in TARGET_OBS:
             raise ValueError(f"unknown target_obs {target_obs!r}; valid: {', '.join(TARGET_OBS)}")
-        self.target_obs = target_obs
+        if int(decision_period) != decision_period or not 1 <= decision_period <= 100:
+            raise ValueError(f"decision_period must be an integer in [1, 100], got "
+                             f"{decision_period!r}")
+        self.target_obs, self.decision_period = target_obs, int(decision_period)
         self.scene = check_scene(get_scene(scene))   # check_scene, the flood fill: after train()
         warn_if_unreachable(self.scene)
         self.num_envs = n = int(num_envs)
@@ -432,7 +482,7 @@ class AGVArena:
             raise ValueError("actions contain NaN or inf")
         self._forces[self._rows] = np.clip(a, -1.0, 1.0) * FORCE_MAX
         self._touched[:] = False
-        for _ in range(DECISION_PERIOD):      # the action is held for the whole decision period
+        for _ in range(self.decision_period):   # the action is held for the whole decision
             pymunk.batch.set_space_bodies(    # pymunk clears forces after every step
                 self.space, pymunk.batch.BodyFields.FORCE, self._force_buffer)
             self.space.step(PHYSICS_DT)       # may call _on_touch
@@ -697,10 +747,10 @@ def total_loss(agent, mb, cfg):
 
 
 # =============================================================================================
-# Algorithm 1 -- RND-PPO (and the PPO baseline: the same loop with beta = 0, no predictor,
-# one value head and its own gamma and std cap, ALGO_DEFAULTS)
+# Algorithm 1 -- RND-PPO (rnd_ppo; the PPO baseline, ppo, is the same loop without r_i, and
+# rnd_ppo_count adds an episodic count to r_i, beyond the paper)
 # =============================================================================================
-# The paper's pseudocode (21 numbered lines), in our words, and where we do otherwise:
+# The paper's pseudocode (21 numbered lines), in our words:
 #   1      inputs: E epochs, minibatch size B, M iterations, N_pre predictor steps, and the
 #          paper's N, decisions per iteration: our T (num_steps), in each of num_envs arenas
 #   2-3    initialise the policy and critic theta, RND's target phi and predictor phi_hat
@@ -708,18 +758,39 @@ def total_loss(agent, mb, cfg):
 #   5        collect T_m = {s_t, s_t+1, a_t, r_e_t} by running pi_theta
 #   6        update the observation normalisation parameters with T_m
 #   7-12     for N_pre steps: r_i = ||f_hat(s_t+1) - f(s_t+1)||^2 (Eq. 3), Adam on phi_hat
-#            (line 11). Ours: r_i once, on every s_t+1 of T_m (lines 8-9's samples are
-#            T_m's), then N_pre Adam steps on minibatches of B; and r_i divided by the
-#            root of this episode's visits to the AGV's cell (EpisodicCount; README: How a
-#            run fails)
-#   13-14    normalise r_i and r_e (ours: r_e only with --norm-r-e; README: How a run fails)
-#   15       total reward r = alpha r_e_hat + beta r_i_hat (ours, with two value heads: the
-#            sum is taken over the two parts' advantages on line 16, and r itself is unused)
-#   16       advantages A_t with the value V (GAE; Eq. (4) is its lambda = 1 case)
+#   13-14    normalise r_i and r_e
+#   15       total reward r = alpha r_e_hat + beta r_i_hat
+#   16       advantages A_t with the value V (Eq. 4)
 #   17-20    for E epochs, for each minibatch of B: maximise L(theta) of Eq. (6) with Adam
-#            (line 19). Ours: minibatches of transitions, each epoch all of them, and the loss
-#            adds the critic's error, an entropy bonus and a bounds penalty (total_loss)
 #   21     end for
+# Where the defaults differ from the paper's text or, where it is silent, from ML-Agents'
+# defaults (which made its numbers); each with its source and the flag of the paper's way:
+#   lines 7-12  r_i once on every s_t+1 of T_m, then N_pre steps on minibatches of it: lines
+#               8-9's fresh samples are T_m's (RND's implementations; no flag)
+#   line 13     r_i's return std over about the last 10,240 returns (ours, rounds 4 and 8;
+#               --r-i-window 0: over the whole run, RND's recipe)
+#   line 14     r_e as Eq. (2) gives it (ML-Agents; --norm-r-e)
+#   lines 15-16 a value head per reward, line 15's sum taken over their advantages
+#               (ML-Agents; --value-heads 1); r_e's discount 0.999 (ours, round 8;
+#               ML-Agents: 0.99, --gamma 0.99); GAE lambda 0.95 (ML-Agents; Eq. 4 is
+#               --gae-lambda 1)
+#   lines 17-20 minibatches of transitions, not episodes (PPO's implementations; no flag);
+#               line 19 adds to Eq. (6) the critic's error (--vf-coef; a critic must learn),
+#               an entropy bonus (ML-Agents; --ent-coef 0) and a penalty on a mean outside
+#               the action box (ours, round 1; --bound-coef 0); each step's gradient norm
+#               clipped to 0.5 (the PPO implementation details; --max-grad-norm 1e9)
+#   the policy  a std capped at 1 by a clamp, so a std pushed above it stays at 1 (ours,
+#               round 2; --std-max 0); the env clips the sample to [-1, 1] (ML-Agents sends
+#               clamp(a, -3, 3) / 3; no flag); a constant step size (ours, round 9;
+#               ML-Agents decays it: --lr-decay)
+#   sizes       B 256, T_m 16 x 64, entropy 0.01, predictor lr 1e-3, beta 2 on r_i_hat
+#               (ours, rounds 1-2; ML-Agents: 1024, 10240, 5e-3, 1e-4, 0.01 on raw r_i)
+#   the input   a running normaliser warmed up by 2,048 random decisions, clipped to [-5, 5]
+#               (the RND paper; --warmup-steps 0, the clip has no flag)
+#   the arena   5 physics steps per decision (ML-Agents' DecisionRequester; the paper gives
+#               none: --decision-period); MaxStep counts decisions (README: the arena)
+# rnd_ppo_count also divides r_i by the root of this episode's visits to the AGV's cell
+# (EpisodicCount, NGU's count form; README: How a run fails).
 
 EPISODE_WINDOW = 100      # metrics average the last 100 finished episodes
 SOLVED_RETURN = 4.8       # where the paper's curves end: 5 - (length - 1) / MaxStep, nearly always
@@ -734,7 +805,7 @@ def make_networks(cfg, device="cpu"):
 
 def value_heads(cfg):
     """cfg.value_heads for RND-PPO; 1 for PPO, which has no r_i."""
-    return cfg.value_heads if cfg.algo == "rnd_ppo" else 1
+    return cfg.value_heads if cfg.algo in RND_ALGOS else 1
 
 
 def learning_rate(cfg, global_step):
@@ -867,12 +938,12 @@ def train(cfg, start=None):
     torch.set_num_threads(cfg.torch_threads)
     device = torch.device("cuda" if cfg.device == "cuda" or (
         cfg.device == "auto" and torch.cuda.is_available()) else "cpu")
-    rnd_on = cfg.algo == "rnd_ppo"
+    rnd_on = cfg.algo in RND_ALGOS
     beta = cfg.beta if rnd_on else 0.0   # the PPO baseline: no intrinsic reward
     T, N, H, gamma = cfg.num_steps, cfg.num_envs, value_heads(cfg), cfg.gamma
     rng = np.random.default_rng(cfg.seed)   # actions' noise and minibatches
     arena = AGVArena(scene_from_dict(start["scene"]) if start else cfg.scene, N, seed=cfg.seed,
-                     target_obs=cfg.target_obs)
+                     target_obs=cfg.target_obs, decision_period=cfg.decision_period)
     obs, _ = arena.reset()
 
     # Lines 1-3: cfg holds the inputs; initialise theta (policy and critic), phi (f, fixed)
@@ -923,23 +994,24 @@ def train(cfg, start=None):
         if cfg.norm_r_e:
             r_e_norm.update(r_e_hat)
             r_e_hat = r_e_norm.normalise(r_e_hat)
-        # Line 15: total reward
-        r = cfg.alpha * r_e_hat + beta * r_i_hat
-        # Line 16: advantages with the value (GAE; Eq. (4) is its lambda = 1 case). With two
-        # value heads (RND-PPO's default) line 15's sum is taken over the advantages of its
-        # two parts instead, each with its own discount: r_e's ends with the episode, r_i's
-        # does not (never terminated, only bootstrapped), so reaching the target does not
-        # cost the curiosity still to come. PPO, and --value-heads 1, take the paper's line.
+        # Lines 15-16: the total reward r = alpha r_e_hat + beta r_i_hat, and advantages with
+        # the value (GAE; Eq. (4) is its lambda = 1 case). With two value heads (RND-PPO's
+        # default, ML-Agents' way) line 15's sum is taken over the advantages of its two parts
+        # instead, each with its own discount: r_e's ends with the episode, r_i's does not
+        # (never terminated, only bootstrapped), so reaching the target does not cost the
+        # curiosity still to come. PPO, and --value-heads 1, take the paper's lines as written.
         v, v_next, term, done = batch["v"], batch["v_next"], batch["terminated"], batch["done"]
         if H == 1:
+            r = cfg.alpha * r_e_hat + beta * r_i_hat                       # line 15
             adv, ret = gae(r, v[..., 0], v_next[..., 0], term, done, gamma, cfg.gae_lambda)
             ret = ret[..., None]
         else:
+            r = None   # line 15's sum is the sum of the two advantages, below
             adv_e, ret_e = gae(cfg.alpha * r_e_hat, v[..., 0], v_next[..., 0], term, done,
                                gamma, cfg.gae_lambda)
             adv_i, ret_i = gae(beta * r_i_hat, v[..., 1], v_next[..., 1], np.zeros_like(done),
                                done, cfg.gamma_i, cfg.gae_lambda)
-            adv, ret = adv_e + adv_i, np.stack([ret_e, ret_i], axis=-1)
+            adv, ret = adv_e + adv_i, np.stack([ret_e, ret_i], axis=-1)   # line 15, summed
         # Lines 17-20: E epochs of minibatches of B, maximising Eq. (6) with Adam
         data = {k: torch.as_tensor(x.reshape(T * N, *x.shape[2:]), dtype=torch.float32,
                                    device=device) for k, x in dict(
@@ -961,11 +1033,12 @@ def field_type(field):   # a Config field's annotation, a string under `from __f
 
 LIMITS = {**dict.fromkeys(("total_timesteps", "num_envs", "num_steps", "epochs", "batch_size",
                            "hidden", "layers", "rnd_hidden", "rnd_k", "torch_threads"), (1, None)),
+          "decision_period": (1, 100),
           **dict.fromkeys(("n_pre", "warmup_steps", "alpha", "beta", "lr", "rnd_lr", "ent_coef",
                            "vf_coef", "max_grad_norm", "clip_eps", "bound_coef", "r_i_window",
                            "std_max", "rnd_target_scale", "episodic_cell"), (0, None)),
           **dict.fromkeys(("gamma", "gamma_i", "gae_lambda"), (0, 1)), "seed": (0, 2 ** 63 - 1)}
-CHOICES = dict(algo=("rnd_ppo", "ppo"), value_heads=(1, 2), rnd_input=tuple(RND_INPUTS),
+CHOICES = dict(algo=ALGOS, value_heads=(1, 2), rnd_input=tuple(RND_INPUTS),
                device=("auto", "cpu", "cuda"), target_obs=TARGET_OBS)
 
 
@@ -999,6 +1072,9 @@ def validate(cfg, scene=None):
             problems.append(str(e))
     if cfg.device == "cuda" and not torch.cuda.is_available():
         problems.append("device cuda was asked for, but torch sees no CUDA device")
+    if cfg.algo == "rnd_ppo_count" and not cfg.episodic_cell:
+        problems.append("rnd_ppo_count is RND-PPO with the episodic count: episodic_cell must "
+                        "be at least 0.1 m (for the paper's RND-PPO, --algo rnd_ppo)")
     if 0 < cfg.episodic_cell < 0.1:   # a count per cell per env: 0.1 m in 40 m is 160,000
         problems.append(f"episodic_cell must be 0 (off) or at least 0.1 m, got {cfg.episodic_cell}")
     if cfg.adv_norm and cfg.batch_size < 2:
@@ -1165,7 +1241,7 @@ def metrics_of(record, cfg):
         clip_frac=float((np.abs(record["a"]) > 1).mean()), mu_abs=record["mu"].abs().mean().item(),
         std=record["std"].mean().item(),
         r_e_scale=float(state["r_e_norm"].scale) if cfg.norm_r_e else 1.0,
-        r_i_scale=float(state["r_i_norm"].scale) if cfg.algo == "rnd_ppo" else math.nan,
+        r_i_scale=float(state["r_i_norm"].scale) if cfg.algo in RND_ALGOS else math.nan,
         r_e_hat_max=float(np.abs(record["r_e_hat"]).max()),
         r_i_hat_max=float(np.abs(record["r_i_hat"]).max()),
         explained_var=explained_variance(record["ret"].sum(-1), record["v"].sum(-1)))
@@ -1472,7 +1548,7 @@ def write_atomic(path, write):
 
 # Settings that came after the first model.pt files, with the value that reproduces a run from
 # before them: a saved config without one resumes and evaluates as it trained.
-SINCE = {"episodic_cell": 0.0}
+SINCE = {"episodic_cell": 0.0, "decision_period": 5}
 CHECKPOINT_KEYS = dict(config=dict, scene=dict, global_step=int, wall_s=(int, float),
                        episodes=list, rng=dict, arena_rng=dict, torch_rng=torch.Tensor,
                        **dict.fromkeys(PARTS, dict))
@@ -1662,7 +1738,8 @@ def evaluate(model_path, episodes=100, render=None, seed=0):
     (steps, 2) array per episode), success (a boolean per episode), scene and seed (the
     model's). `render` is a PNG path for a top view of the paths."""
     cfg, scene, agent, _, obs_norm = load_policy(model_path)
-    arena = AGVArena(scene, episodes, seed=seed, target_obs=cfg.target_obs)
+    arena = AGVArena(scene, episodes, seed=seed, target_obs=cfg.target_obs,
+                     decision_period=cfg.decision_period)
     obs, _ = arena.reset()
     paths, running = [[p] for p in arena.positions], np.ones(episodes, bool)
     success, length = np.zeros(episodes, bool), np.zeros(episodes, int)
@@ -1693,7 +1770,8 @@ def novelty(model_path, grid=40, target=None):
     h = scene.side / 2 - AGV_RADIUS
     xs = zs = np.linspace(-h, h, grid)
     points = np.array([(x, z) for z in zs for x in xs])
-    arena = AGVArena(scene, len(points), seed=0, target_obs=cfg.target_obs)
+    arena = AGVArena(scene, len(points), seed=0, target_obs=cfg.target_obs,
+                     decision_period=cfg.decision_period)
     arena.reset()
     arena.target_positions[:] = scene.targets[0] if target is None else target
     for body, origin, p in zip(arena.bodies, arena.origins, points):
@@ -1802,7 +1880,8 @@ def record_episodes(model_path, episodes=1, seed=0):
     hit and how far), the return so far and, for an RND-PPO model, Eq. (3)'s r_i of the
     observation (None for PPO, whose predictor never trained)."""
     cfg, scene, agent, rnd, obs_norm = load_policy(model_path)
-    arena, recorded = AGVArena(scene, 1, seed=seed, target_obs=cfg.target_obs), []
+    arena, recorded = AGVArena(scene, 1, seed=seed, target_obs=cfg.target_obs,
+                               decision_period=cfg.decision_period), []
 
     def view(o, ret, done, heading):
         rays, vel = o[0, 8:].reshape(NUM_RAYS, RAY_FEATURES), o[0, 6:8]
@@ -1810,7 +1889,7 @@ def record_episodes(model_path, episodes=1, seed=0):
             heading = math.atan2(vel[1], vel[0])
         with torch.inference_mode():
             r_i = rnd.r_i(torch.as_tensor(obs_norm.normalise(o))).item() \
-                if cfg.algo == "rnd_ppo" else None
+                if cfg.algo in RND_ALGOS else None
         target = o[0, [3, 5]] + (o[0, [0, 2]] if cfg.target_obs == "agent" else 0.0)
         return dict(pos=o[0, [0, 2]], target=target, heading=heading, ret=ret, done=done,
                     hit=rays[:, :3].argmax(1), dist=rays[:, 3] * scene.ray_length, r_i=r_i)
@@ -1964,7 +2043,7 @@ def plot_novelty_maps(out, path):
 def plot_study_curves(metrics, path, title):
     """Mean (line) and min-max over seeds (band) of return and episode length, per algorithm,
     from where every seed's window holds MIN_EPISODES episodes."""
-    fig, ax_r, ax_l = curve_axes(title, legend_rows=2)
+    fig, ax_r, ax_l = curve_axes(title, legend_rows=len(metrics))
     for algo, runs in metrics.items():
         n = min(len(rows) for rows in runs)
         steps = np.array([r["global_step"] for r in runs[0][:n]])
@@ -1972,9 +2051,9 @@ def plot_study_curves(metrics, path, title):
             y = np.array([curve(rows[:n], key) for rows in runs])
             ok = ~np.isnan(y).any(0)
             ax.plot(steps[ok], y[:, ok].mean(0), color=COLOURS[algo],
-                    label=f"{algo}, mean of {len(runs)} seeds")
+                    label=f"{ALGO_LABELS[algo]}, mean of {len(runs)} seeds")
             ax.fill_between(steps[ok], y[:, ok].min(0), y[:, ok].max(0), color=COLOURS[algo],
-                            alpha=0.2, lw=0, label=f"{algo}, min-max over seeds")
+                            alpha=0.2, lw=0, label=f"{ALGO_LABELS[algo]}, min-max over seeds")
     finish_curves(fig, ax_r, ax_l, path)
 
 
@@ -1986,7 +2065,7 @@ def plot_training_trajectories(outs, path, episodes=6):
         for ax, pct in zip(row, SNAPSHOTS + (100,)):
             result = evaluate(snapshot_path(out, pct), episodes)
             draw_paths(ax, result)
-            ax.set_title(f"{algo}, seed {result['seed']}, {pct} % trained: "
+            ax.set_title(f"{ALGO_LABELS[algo]}, seed {result['seed']}, {pct} % trained: "
                          f"{result['success'].sum()} of {episodes} reach", fontsize=9)
     fig.suptitle("deterministic policy (the mean action); green: reached the target, purple: "
                  "truncated at MaxStep", fontsize=10)
@@ -1997,8 +2076,7 @@ def plot_training_trajectories(outs, path, episodes=6):
 # The study: PPO against RND-PPO over seeds (the paper's Section IV, with statistics)
 # =============================================================================================
 
-ALGOS = ("ppo", "rnd_ppo")
-COLOURS = {"ppo": "tab:orange", "rnd_ppo": "tab:blue"}
+COLOURS = {"ppo": "tab:orange", "rnd_ppo": "tab:blue", "rnd_ppo_count": "tab:green"}
 # Section IV: steps at which each single run of the paper first reached a return of about 4.8
 # (None: PPO never did within 1M steps in complex_dynamic).
 PAPER_STEPS = {"simple_static": {"rnd_ppo": 0.18e6, "ppo": 0.39e6},
@@ -2149,10 +2227,11 @@ def run_all(cfgs, jobs):
                        "they were interrupted; the same command resumes them")
 
 
-def random_success(scene, episodes=100, seed=0):
+def random_success(scene, episodes=100, seed=0, decision_period=DECISION_PERIOD):
     """How often the untrained policy's noise, N(0, 1) forces clipped to [-1, 1], reaches the
     target within MaxStep: how sparse a scene's reward is before any learning."""
-    arena, rng = AGVArena(scene, episodes, seed=seed), np.random.default_rng(seed)
+    arena = AGVArena(scene, episodes, seed=seed, decision_period=decision_period)
+    rng = np.random.default_rng(seed)
     arena.reset()
     running, hit = np.ones(episodes, bool), np.zeros(episodes, bool)
     while running.any():
@@ -2163,7 +2242,7 @@ def random_success(scene, episodes=100, seed=0):
 
 
 def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
-    """--compare: trains PPO and RND-PPO on seeds 1..seeds of each scene (reusing finished
+    """--compare: trains the three arms (ALGOS) on seeds 1..seeds of each scene (reusing finished
     runs, resuming partial ones), draws figures/<scene>_curves.png and, for every scene but the
     simple ones, the trajectory figure (of a seed that reached 4.8 and of one that did not)
     and the novelty maps, and returns the rows of the results table."""
@@ -2193,7 +2272,8 @@ def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
                               os.path.join(fig_dir, f"{name}_novelty.png"))
         for algo, ms in metrics.items():
             table.append(dict(scene=scene, algo=algo, solved=[solved_at(m) for m in ms],
-                              seeds=seeds, budget=cfg.total_timesteps, random=random_success(scene),
+                              seeds=seeds, budget=cfg.total_timesteps, random=random_success(
+                                  scene, decision_period=cfg.decision_period),
                               paper=PAPER_STEPS.get(scene, {}).get(algo),
                               final_return=mean_of([m[-1]["return_mean"] for m in ms]),
                               final_len=mean_of([m[-1]["ep_len_mean"] for m in ms]),
@@ -2201,7 +2281,7 @@ def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
                                        for m in ms),
                               success=np.mean([evaluation(run_dir(c)) for c in by_algo[algo]])))
         trained = sum(c in todo for cs in by_algo.values() for c in cs)
-        print(f"{scene}: {trained} runs trained, {2 * seeds - trained} reused; figures in "
+        print(f"{scene}: {trained} runs trained, {len(ALGOS) * seeds - trained} reused; figures in "
               f"{fig_dir}/", flush=True)
     return table
 
@@ -2248,7 +2328,8 @@ def results_markdown(table):
             "not within 1M" if r["scene"] in PAPER_STEPS else "not in the paper"
         final = ["-" if math.isnan(r[k]) else f"{r[k]:.{d}f}" for k, d in (("final_return", 2),
                                                                            ("final_len", 0))]
-        lines.append(f"| {r['scene']} | {r['algo']} | {len(got)}/{r['seeds']} ({low:.0%}-"
+        algo = r["algo"] + (" (beyond the paper)" if "beyond" in ALGO_LABELS[r["algo"]] else "")
+        lines.append(f"| {r['scene']} | {algo} | {len(got)}/{r['seeds']} ({low:.0%}-"
                      f"{high:.0%}) | {steps} | {paper} | {r['fell']} | {final[0]} | {final[1]} | "
                      f"{r['success']:.0%} | {r['random']:.0%} |")
     return "\n".join(lines) + "\n"
@@ -2378,7 +2459,7 @@ def explain_lines(record, cfg, total):
     agent, rnd, obs_norm = state["agent"], state["rnd"], state["obs_norm"]
     size = lambda net: f"{sum(p.numel() for p in net.parameters()):,} parameters"
     std = np.sqrt(obs_norm.var)
-    rnd_on, T, N = cfg.algo == "rnd_ppo", cfg.num_steps, cfg.num_envs
+    rnd_on, T, N = cfg.algo in RND_ALGOS, cfg.num_steps, cfg.num_envs
     a, r_e, v = record["a"], record["r_e"], record["v"]
     yield "Lines 1-3", "the inputs (Config); initialise the policy and critic theta, RND's " \
         "target phi and predictor phi_hat", [
@@ -2477,7 +2558,9 @@ def explain(cfg):
 # =============================================================================================
 
 EXAMPLES = """examples:
-  python rnd_ppo_agv.py --scene simple_static         # train RND-PPO (--algo ppo: baseline)
+  python rnd_ppo_agv.py --scene simple_static         # train the paper's RND-PPO
+  python rnd_ppo_agv.py --scene simple_static --algo ppo            # the PPO baseline
+  python rnd_ppo_agv.py --scene simple_static --algo rnd_ppo_count  # beyond the paper
   python rnd_ppo_agv.py --eval runs/simple_static__rnd_ppo__s1/model.pt --render
   python rnd_ppo_agv.py --eval runs/simple_static__rnd_ppo__s1/model.pt --gif   # episode.gif
   python rnd_ppo_agv.py --scene simple_static --explain   # Algorithm 1, line by line
@@ -2512,8 +2595,9 @@ def flag_options(field):
 
 def build_parser():
     parser = argparse.ArgumentParser(
-        description="RND-PPO for AGV path planning (arXiv 2404.12594). Trains RND-PPO (or the "
-        "PPO baseline) on a warehouse scene unless another action is given.",
+        description="RND-PPO for AGV path planning (arXiv 2404.12594). Trains the paper's "
+        "RND-PPO (or --algo ppo, the baseline, or rnd_ppo_count, beyond the paper) on a "
+        "warehouse scene unless another action is given.",
         epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     group = parser.add_argument_group("what to do (one of these; default: train)")
     actions = group.add_mutually_exclusive_group()
@@ -2521,7 +2605,7 @@ def build_parser():
                          "(its settings; --total-timesteps may extend it)")
     actions.add_argument("--eval", metavar="MODEL_PT", help="evaluate this model.pt's "
                          "deterministic policy (the mean action)")
-    actions.add_argument("--compare", action="store_true", help="the study: ppo and rnd_ppo on "
+    actions.add_argument("--compare", action="store_true", help="the study: the three --algo arms on "
                          f"seeds 1..--seeds of --scene (or all), {STUDY_STEPS:,} steps each")
     actions.add_argument("--explain", action="store_true", help="print what each line of "
                          "Algorithm 1 produces in one iteration (writes nothing)")

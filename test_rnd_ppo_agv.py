@@ -985,6 +985,73 @@ def test_line_15_weighs_r_e_hat_by_alpha_and_r_i_hat_by_beta_and_line_16_uses_it
     np.testing.assert_allclose(record["adv"], adv)
 
 
+def test_line_15_with_two_value_heads_is_the_sum_of_the_two_parts_advantages(tmp_path):
+    cfg = tiny_config(tmp_path, alpha=0.5, beta=3.0)   # two value heads: the default
+    record = next(agv.train(cfg))
+    assert record["r"] is None   # r itself is never formed: nothing would read it
+    v, v_next, done = record["v"], record["v_next"], record["done"]
+    adv_e, _ = agv.gae(0.5 * record["r_e_hat"], v[..., 0], v_next[..., 0], record["terminated"],
+                       done, cfg.gamma, cfg.gae_lambda)
+    adv_i, _ = agv.gae(3.0 * record["r_i_hat"], v[..., 1], v_next[..., 1], np.zeros_like(done),
+                       done, cfg.gamma_i, cfg.gae_lambda)   # r_i's never terminates
+    np.testing.assert_allclose(record["adv"], adv_e + adv_i)
+
+
+def test_the_arms_are_the_paper_s_rnd_ppo_the_count_beyond_it_and_ppo_with_its_own_settings():
+    paper, count, ppo = (agv.Config(algo=a) for a in ("rnd_ppo", "rnd_ppo_count", "ppo"))
+    assert agv.Config().algo == "rnd_ppo" and paper.episodic_cell == 0.0   # the paper's r_i
+    assert count.episodic_cell == 2.0 and ppo.episodic_cell == 0.0
+    assert (paper.gamma, paper.std_max) == (count.gamma, count.std_max) == (0.999, 1.0)
+    assert (ppo.gamma, ppo.std_max) == (0.99, 0.0) and agv.value_heads(ppo) == 1
+    assert agv.value_heads(paper) == agv.value_heads(count) == 2
+    for a, b in ((paper, count), (count, ppo), (ppo, paper)):   # the study switches arms so
+        assert agv.for_algo(a, b.algo) == b
+    assert "beyond the paper" in agv.ALGO_LABELS["rnd_ppo_count"]
+    with pytest.raises(ValueError, match="rnd_ppo_count is RND-PPO with the episodic count"):
+        agv.validate(agv.Config(algo="rnd_ppo_count", episodic_cell=0.0))
+    help_text = agv.build_parser().format_help()
+    assert "rnd_ppo_count: RND-PPO with r_i divided by an episodic count (beyond the paper)" in \
+        " ".join(help_text.split())
+
+
+def test_a_decision_covers_top_speed_x_period_x_physics_dt_at_steady_full_force():
+    empty = dataclasses.replace(agv.SCENES["complex_static"], name="empty", shelves=(),
+                                start=(-15.0, 0.0))   # 8 m of full force along +x fit
+    for period in (1, 2, 5):
+        arena = agv.AGVArena(empty, 1, seed=0, decision_period=period)
+        arena.reset()
+        x = []
+        for _ in range(100 // period):   # 2 s: the speed is steady (damping's time: 0.4 s)
+            arena.step(np.array([[1.0, 0.0]]))
+            x.append(arena._state()[0, 0])
+        step = x[-1] - x[-2]   # the last decision's distance, at top speed
+        assert step == pytest.approx(agv.TOP_SPEED * period * agv.PHYSICS_DT, rel=0.01), period
+    assert agv.Config().decision_period == agv.DECISION_PERIOD == 5
+
+
+def test_a_run_from_before_the_arms_resumes_and_evaluates_with_its_count(tmp_path,
+                                                                         monkeypatch):
+    """A run of --algo rnd_ppo from before the arms had the count on (its config says
+    episodic_cell 2) and no decision_period: it resumes and evaluates as what it was."""
+    out = agv.run(tiny_config(tmp_path, algo="rnd_ppo", episodic_cell=2.0,
+                              total_timesteps=64 + 128), quiet=True)
+    ckpt = torch.load(os.path.join(out, "model.pt"), weights_only=True)
+    del ckpt["config"]["decision_period"]   # as a model.pt written before the setting was
+    torch.save(ckpt, os.path.join(out, "model.pt"))
+    with open(os.path.join(out, "config.json")) as f:
+        saved = {k: v for k, v in json.load(f).items() if k != "decision_period"}
+    with open(os.path.join(out, "config.json"), "w") as f:
+        json.dump(saved, f)
+    cfg = agv.load_policy(os.path.join(out, "model.pt"))[0]
+    assert (cfg.algo, cfg.episodic_cell, cfg.decision_period) == ("rnd_ppo", 2.0, 5)
+    counts, real = [], agv.EpisodicCount
+    monkeypatch.setattr(agv, "EpisodicCount", lambda *a: counts.append(a) or real(*a))
+    assert agv.main(["--resume", os.path.join(out, "model.pt"), "--total-timesteps",
+                     str(64 + 2 * 128), "--quiet"]) == 0
+    assert [c[2] for c in counts] == [2.0]   # trained on with its count of 2 m cells
+    assert agv.main(["--eval", os.path.join(out, "model.pt"), "--episodes", "1"]) == 0
+
+
 def test_r_e_reaches_line_15_raw_unless_norm_r_e(tmp_path):
     for norm in (False, True):
         out = agv.run(tiny_config(tmp_path / str(norm), norm_r_e=norm), quiet=True)
@@ -1103,7 +1170,7 @@ def test_episodic_count_divides_r_i_by_the_root_of_this_episode_s_visits_to_its_
 def test_episodic_cell_multiplies_r_i_by_that_factor_before_line_13_and_is_off_at_0(tmp_path):
     plain = agv.train(tiny_config(tmp_path, episodic_cell=0.0))
     damped = agv.train(tiny_config(tmp_path, episodic_cell=2.0))
-    assert agv.Config().episodic_cell == 2.0   # the default
+    assert agv.Config(algo="rnd_ppo_count").episodic_cell == 2.0   # the count arm's default
     p1, d1 = next(plain), next(damped)
     np.testing.assert_array_equal(d1["s_next"], p1["s_next"])   # the same first T_m
     assert (p1["episodic_factor"] == 1).all()
@@ -1321,7 +1388,7 @@ def test_ctrl_c_saves_everything_and_exits_130_saying_how_to_continue(tmp_path):
 
 @pytest.mark.parametrize("argv, message", [
     (["--scene", "warehouse"], "valid scenes: simple_static"),
-    (["--algo", "sac"], "valid: rnd_ppo, ppo"),
+    (["--algo", "sac"], "valid: ppo, rnd_ppo, rnd_ppo_count"),
     (["--total-timesteps", "-5"], "total_timesteps must be at least 1"),
     (["--batch-size", "4096", "--num-envs", "4", "--num-steps", "64"], "larger than the rollout"),
     (["--gamma", "1.5"], "gamma must lie in [0, 1]"),
@@ -1799,11 +1866,11 @@ def test_results_table_counts_failed_seeds_in_the_median_and_runs_that_fell_back
 
 
 @slow
-def test_compare_trains_both_algorithms_then_reuses_them(tmp_path, monkeypatch, capsys):
+def test_compare_trains_the_three_arms_then_reuses_them(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     cfg = agv.Config(**{**TINY, "total_timesteps": 64 + 128})
     agv.compare(cfg, ["simple_static"], seeds=1, jobs=2)
-    assert "2 runs trained, 0 reused" in capsys.readouterr().out
+    assert "3 runs trained, 0 reused" in capsys.readouterr().out
     tag = agv.study_tag(cfg)   # settings other than the study's: their own run directories
     assert tag.startswith("__total_timesteps192") and agv.study_tag(
         agv.Config(total_timesteps=agv.STUDY_STEPS)) == ""
@@ -1815,9 +1882,9 @@ def test_compare_trains_both_algorithms_then_reuses_them(tmp_path, monkeypatch, 
     assert (tmp_path / "figures" / f"simple_static{tag}__1seeds_curves.png").exists()
     assert not (tmp_path / "figures" / f"simple_static{tag}_curves.png").exists()
     rows = agv.compare(cfg, ["simple_static"], seeds=1, jobs=2)
-    assert "0 runs trained, 2 reused" in capsys.readouterr().out
+    assert "0 runs trained, 3 reused" in capsys.readouterr().out
     assert [(r / "model.pt").stat().st_mtime_ns for r in runs] == stamps
-    assert [r["algo"] for r in rows] == ["ppo", "rnd_ppo"]
+    assert [r["algo"] for r in rows] == ["ppo", "rnd_ppo", "rnd_ppo_count"]
     table = agv.results_markdown(rows)
     assert "| simple_static | ppo | 0/1 (0%-79%) | - (none within" in table and "0.39M" in table
     readme = tmp_path / "README.md"
@@ -1841,9 +1908,9 @@ def test_a_study_of_one_scene_keeps_its_table_apart_and_leaves_the_readme(tmp_pa
     lines = out.splitlines()
     table = lines.index(next(line for line in lines if line.startswith("| scene |")))
     done = [line for line in lines[:table] if line.startswith("[")]
-    assert [line[:9] for line in done] == ["[1/2 done", "[2/2 done"] and "ETA" in done[-1]
+    assert [line[:9] for line in done] == ["[1/3 done", "[2/3 done", "[3/3 done"] and "ETA" in done[-1]
     assert all("simple_static" in line and "seed 1" in line for line in done)
-    assert "2 runs, 0 of them done before" in out and "nan" not in out.lower()
+    assert "3 runs, 0 of them done before" in out and "nan" not in out.lower()
 
 
 @slow
