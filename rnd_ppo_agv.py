@@ -26,7 +26,6 @@ import collections
 import contextlib
 import dataclasses
 import errno
-import fcntl
 import functools
 import glob
 import io
@@ -34,13 +33,23 @@ import json
 import math
 import multiprocessing
 import os
+import shlex
 import signal
 import sys
 import tempfile
 import time
 import warnings
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
+
+try:   # the run directory's lock (RunFiles.take_lock): fcntl on POSIX, msvcrt on Windows
+    import fcntl
+except ImportError:
+    fcntl = None
+try:
+    import msvcrt
+except ImportError:
+    msvcrt = None
 
 import numpy as np
 import pymunk
@@ -935,7 +944,7 @@ def train(cfg, start=None):
         for record in train(Config(total_timesteps=20_000)):
             print(record["global_step"], record["r_i"].mean())
     """
-    torch.set_num_threads(cfg.torch_threads)
+    torch.set_num_threads(min(cfg.torch_threads, os.cpu_count() or 1))
     device = torch.device("cuda" if cfg.device == "cuda" or (
         cfg.device == "auto" and torch.cuda.is_available()) else "cpu")
     rnd_on = cfg.algo in RND_ALGOS
@@ -1032,12 +1041,31 @@ def field_type(field):   # a Config field's annotation, a string under `from __f
 
 
 LIMITS = {**dict.fromkeys(("total_timesteps", "num_envs", "num_steps", "epochs", "batch_size",
-                           "hidden", "layers", "rnd_hidden", "rnd_k", "torch_threads"), (1, None)),
-          "decision_period": (1, 100),
+                           "hidden", "layers", "rnd_hidden", "rnd_k"), (1, None)),
+          "decision_period": (1, 100), "torch_threads": (1, 1024),
           **dict.fromkeys(("n_pre", "warmup_steps", "alpha", "beta", "lr", "rnd_lr", "ent_coef",
                            "vf_coef", "max_grad_norm", "clip_eps", "bound_coef", "r_i_window",
                            "std_max", "rnd_target_scale", "episodic_cell"), (0, None)),
           **dict.fromkeys(("gamma", "gamma_i", "gae_lambda"), (0, 1)), "seed": (0, 2 ** 63 - 1)}
+MAX_BYTES = 4 * 2 ** 30   # a run whose networks and arrays would need more is refused
+# every float setting must fit a float32: the networks are float32
+FLOAT32_MAX, FLOAT32_TINY = float(np.finfo(np.float32).max), float(np.finfo(np.float32).tiny)
+
+
+def bytes_needed(cfg):
+    """What a run's networks (weights, gradients, Adam's moments, checkpoint copies) and one
+    iteration's arrays take, roughly, computed from the settings before anything is built."""
+    def mlp(*sizes):
+        return sum((a + 1) * b for a, b in zip(sizes[:-1], sizes[1:]))
+    body = [cfg.hidden] * cfg.layers
+    weights = mlp(OBS_DIM, *body, 2) + mlp(OBS_DIM, *body, 2) + 2 * mlp(
+        OBS_DIM, cfg.rnd_hidden, cfg.rnd_hidden, cfg.rnd_k)
+    activations = cfg.batch_size * (cfg.layers * cfg.hidden * 3 + 2 * cfg.rnd_hidden + cfg.rnd_k)
+    per_decision = OBS_DIM * 48 + 512   # T_m's observations raw, normalised, as tensors
+    return 4 * 8 * weights + 4 * 8 * activations + cfg.num_steps * cfg.num_envs * per_decision \
+        + cfg.num_envs * 20_000   # an arena copy's bodies, shapes and rays
+
+
 CHOICES = dict(algo=ALGOS, value_heads=(1, 2), rnd_input=tuple(RND_INPUTS),
                device=("auto", "cpu", "cuda"), target_obs=TARGET_OBS)
 
@@ -1053,6 +1081,9 @@ def validate(cfg, scene=None):
             problems.append(f"{field.name} must be of type {kind.__name__}, got {value!r}")
         elif kind is float and not math.isfinite(value):
             problems.append(f"{field.name} must be a finite number, got {value}")
+        elif kind is float and (abs(value) > FLOAT32_MAX or 0 < abs(value) < FLOAT32_TINY):
+            problems.append(f"{field.name} must fit a float32 (0, or 1.2e-38 to 3.4e38 in size), "
+                            f"got {value:g}")
     if problems:
         raise ValueError("invalid settings:\n  " + "\n  ".join(problems))
     for name, (low, high) in LIMITS.items():
@@ -1061,6 +1092,11 @@ def validate(cfg, scene=None):
             problems.append(f"{name} must be at least {low}, got {value}" if high is None else
                             f"{name} must lie in [{low}, {'2^63-1' if name == 'seed' else high}]"
                             f", got {value}")
+    if not problems and bytes_needed(cfg) > MAX_BYTES:
+        problems.append(f"these sizes (hidden {cfg.hidden} x {cfg.layers}, rnd_hidden "
+                        f"{cfg.rnd_hidden}, rnd_k {cfg.rnd_k}, num_envs {cfg.num_envs} x "
+                        f"num_steps {cfg.num_steps}, batch_size {cfg.batch_size}) would need "
+                        f"about {bytes_needed(cfg) / 2 ** 30:,.0f} GiB; at most 4 GiB is allowed")
     problems += [f"unknown {name} {getattr(cfg, name)!r}; valid: {', '.join(map(str, valid))}"
                  for name, valid in CHOICES.items() if getattr(cfg, name) not in valid]
     if cfg.scene not in SCENES and (scene is None or scene.name != cfg.scene):
@@ -1109,6 +1145,10 @@ def check_scene(scene):
     if scene.side <= 0 or scene.max_steps <= 0 or scene.ray_length <= 0 or not scene.targets:
         raise bad("side, max_steps and ray_length must be positive and there must be at least "
                   "one target spot")
+    if scene.side > 1000 or scene.max_steps > MAX_EPISODE or len(scene.targets) > 100 or \
+            len(scene.shelves) > 1000:
+        raise bad(f"side must be at most 1000 m, max_steps at most {MAX_EPISODE:,}, and there "
+                  "may be at most 100 target spots and 1000 shelves")
     half = scene.side / 2
     for x0, z0, x1, z1 in scene.shelves:
         if not (-half <= x0 < x1 <= half and -half <= z0 < z1 <= half):
@@ -1121,6 +1161,9 @@ def check_scene(scene):
         if any(box_distance((x, z), s) < r for s in scene.shelves):
             raise bad(f"{what} {(x, z)} overlaps a shelf")
     return scene
+
+
+MAX_EPISODE = 100_000   # decisions: the paper's longest MaxStep is 4,000
 
 
 @functools.cache   # once per layout: an arena is built many times
@@ -1209,14 +1252,20 @@ def run(cfg, resume=None, overwrite=False, quiet=False):
     it returns. `resume`: a model.pt whose run goes on, in its own directory; a new run refuses
     a directory that holds a run, unless `overwrite`. A signal finishes the iteration, saves and
     raises Interrupted, which says how to continue; a NaN loss raises FloatingPointError after
-    saving the last good iteration; a bad file or place raises RunError. Nothing is written
-    before every setting and file has been checked."""
-    start = load_checkpoint(resume, fit=True) if resume else None
-    if resume:
+    saving the last good iteration; a bad file or place raises RunError. Nothing but the lock
+    is written before every setting and file has been checked, and a checkpoint is read only
+    under the lock: a second process cannot go on from a step the first has moved past."""
+    if resume:   # a bad checkpoint is refused before anything is written, then read again
+        validate(cfg, scene_from_dict(load_checkpoint(resume, fit=True)["scene"]))
         cfg = dataclasses.replace(cfg, out=resume_dir(cfg, resume))
-    validate(cfg, scene_from_dict(start["scene"]) if start else None)
+    else:
+        validate(cfg)
     files = RunFiles(cfg, quiet)
     with deferred_signals(files.stop), files:   # leaving saves model.pt, unlocks the directory
+        files.take_lock()
+        start = load_checkpoint(resume, fit=True) if resume else None
+        if start:
+            validate(cfg, scene_from_dict(start["scene"]))
         files.start(resume, start, overwrite)
         for record in train(cfg, start):
             files.log(record)
@@ -1281,9 +1330,6 @@ class RunFiles:
         """Lock, check, then write config.json and metrics.csv: a fresh run refuses a directory
         that holds a run (unless `overwrite`: then it removes RUN_FILES)."""
         model, config = snapshot_path(self.out, 100), os.path.join(self.out, "config.json")
-        if os.path.exists(self.out) and not os.path.isdir(self.out):
-            raise RunError(f"the run directory {self.out!r} is a file")
-        self.take_lock()
         for path in (self.metrics, config):
             if os.path.exists(path) and not os.path.isfile(path):
                 raise RunError(f"{path} is not a file; move it out of the way")
@@ -1316,8 +1362,10 @@ class RunFiles:
             metrics_line(row, self.columns) for row in [None] + self.rows).encode()))
 
     def take_lock(self):
-        """One writer per run directory: an flock on run.lock, which the kernel releases when
-        the process ends, however it ends (so a killed run's lock blocks no one)."""
+        """One writer per run directory: a lock on run.lock, which the system releases when the
+        process ends, however it ends (so a killed run's lock blocks no one)."""
+        if os.path.exists(self.out) and not os.path.isdir(self.out):
+            raise RunError(f"the run directory {self.out!r} is a file")
         try:
             os.makedirs(self.out, exist_ok=True)
             self.lock = open(os.path.join(self.out, LOCK), "a+")
@@ -1325,7 +1373,7 @@ class RunFiles:
             raise RunError(f"cannot make the run directory {self.out!r} or write in it: "
                            f"{e.strerror}") from None
         try:
-            fcntl.flock(self.lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            lock_exclusively(self.lock)
         except OSError:
             self.lock.seek(0)
             other, self.lock = self.lock.read().strip() or "?", self.lock.close()
@@ -1336,30 +1384,18 @@ class RunFiles:
         self.lock.flush()
 
     def check_own_run(self, resume, ckpt, held, config):
-        """A checkpoint goes on only in its own run, and only forwards: its settings those of
-        config.json (but where and how long it runs), its step a row of metrics.csv, not behind
-        the directory's model.pt, and short of total_timesteps."""
-        model, free = snapshot_path(self.out, 100), ("total_timesteps", "device", "torch_threads",
-                                                     "out")
+        """A checkpoint goes on only in its own run (own_run_problem), and only short of
+        total_timesteps, with the settings it trained with."""
         on_disk = read_config(config) if os.path.isfile(config) else ckpt["config"]
-        differ = sorted(k for k in set(on_disk) | set(ckpt["config"]) if k not in free
-                        and on_disk.get(k) != ckpt["config"].get(k))
-        ahead = load_checkpoint(model)["global_step"] if os.path.exists(model) and \
-            not os.path.samefile(resume, model) else 0
-        for refused, why in (
-                (differ, f"is not the run of {config}: they differ in {', '.join(differ)}; "
-                         "resume it in a directory of its own"),
-                (held and self.step0 not in [r["global_step"] for r in held],
-                 f"is at step {self.step0:,}, a step that {self.metrics} never logged: it is "
-                 "not this directory's run"),
-                (self.step0 >= self.cfg.total_timesteps, f"is at step {self.step0:,}, at or "
-                 f"past total_timesteps {self.cfg.total_timesteps:,}; give a larger "
-                 "--total-timesteps"),
-                (ahead > self.step0, f"is at step {self.step0:,}, but its run went on to step "
-                 f"{ahead:,} ({model}): resuming would drop what came after; copy it into a "
-                 "new directory to branch off there")):
-            if refused:
-                raise RunError(f"{resume} {why}")
+        mine = dataclasses.asdict(self.cfg)
+        differ = sorted(k for k in mine if k not in FREE_SETTINGS and mine[k] !=
+                        ckpt["config"].get(k))
+        problem = own_run_problem(self.out, resume, ckpt, held, on_disk) or (
+            differ and f"trained with other settings than these: {', '.join(differ)}") or (
+            self.step0 >= self.cfg.total_timesteps and f"is at step {self.step0:,}, at or past "
+            f"total_timesteps {self.cfg.total_timesteps:,}; give a larger --total-timesteps")
+        if problem:
+            raise RunError(f"{resume} {problem}")
 
     def new_length(self, old_total):
         """A resumed run with a new total_timesteps goes on as if planned that long: --lr-decay
@@ -1370,10 +1406,10 @@ class RunFiles:
                 step = load_checkpoint(path)["global_step"]
                 os.replace(path, os.path.join(self.out, f"model_step{step}.pt"))
         if not self.quiet:
-            print(f"changing the run's length from {old_total:,} to {self.cfg.total_timesteps:,}"
-                  " steps: the old snapshots are now model_step<step>.pt" + (
-                      f"; the learning rate is {learning_rate(self.cfg, self.step0):.3g} now"
-                      if self.cfg.lr_decay else ""), flush=True)
+            say(f"changing the run's length from {old_total:,} to {self.cfg.total_timesteps:,}"
+                " steps: the old snapshots are now model_step<step>.pt" + (
+                    f"; the learning rate is {learning_rate(self.cfg, self.step0):.3g} now"
+                    if self.cfg.lr_decay else ""))
 
     def log(self, record):
         """One iteration done: a metrics row, a progress line, checkpoints when due."""
@@ -1393,9 +1429,17 @@ class RunFiles:
         self.rows.append(row)
         try:
             with open(self.metrics, "a") as f:
-                f.write(metrics_line(row, self.columns))
+                size = f.tell()
+                try:
+                    f.write(metrics_line(row, self.columns))
+                    f.flush()
+                except OSError:   # a full disk mid-row: no half row is left behind
+                    with contextlib.suppress(OSError):
+                        f.truncate(size)
+                    raise
         except OSError as e:
-            raise RunError(f"cannot write {self.metrics}: {e.strerror}") from None
+            raise RunError(f"cannot write {self.metrics}: " + ("no space left on the device"
+                           if e.errno == errno.ENOSPC else str(e.strerror or e))) from None
         self.last_good = self.checkpoint(record["state"], global_step, row["wall_s"])
         if len(self.rows) % CHECKPOINT_EVERY == 0:
             self.save(snapshot_path(self.out, 100))
@@ -1403,9 +1447,9 @@ class RunFiles:
             if before < pct / 100 * total <= global_step:
                 self.save(snapshot_path(self.out, pct))
         if self.terminal or not self.quiet and (len(self.rows) % 2 == 0 or global_step >= total):
-            print(("\r" if self.terminal else "") + progress_line(row, total) + (
-                      "\033[K" if self.terminal else ""),   # the rest of a longer line cleared
-                  end="" if self.terminal and global_step < total else "\n", flush=True)
+            say(("\r" if self.terminal else "") + progress_line(row, total) + (
+                    "\033[K" if self.terminal else ""),   # the rest of a longer line cleared
+                end="" if self.terminal and global_step < total else "\n")
 
     def checkpoint(self, state, global_step, wall_s):
         """model.pt's content, as a copy that training will not change: only tensors, numbers,
@@ -1427,7 +1471,7 @@ class RunFiles:
             return f"no iteration had finished; nothing was saved in {self.out}"
         model = snapshot_path(self.out, 100)
         return (f"{model} holds step {self.last_good['global_step']:,}; continue with: "
-                f"python rnd_ppo_agv.py --resume {model}")
+                f"python rnd_ppo_agv.py --resume {shlex.quote(model)}")
 
     def __enter__(self):
         return self
@@ -1436,17 +1480,21 @@ class RunFiles:
         """Leaving run()'s loop, whatever happened: the last finished iteration saved, with its
         curves (signals wait meanwhile), and the directory unlocked."""
         self.stop["saving"] = True
-        if self.lock is not None:   # else start() refused: nothing of this run to save
-            try:
-                if self.terminal and self.rows and self.step < self.cfg.total_timesteps:
-                    print(flush=True)   # end the refreshed progress line
+        if self.lock is not None:   # else nothing of this run was locked: nothing to save
+            try:   # the save first: nothing that may fail (printing) comes before it
                 if self.last_good is not None:
                     self.save(snapshot_path(self.out, 100))
                 if self.rows:
                     plot_curves(self.rows, os.path.join(self.out, "curves.png"),
                                 f"{self.cfg.scene}, {self.cfg.algo}, seed {self.cfg.seed}")
+            except RunError as e:
+                if kind is None:
+                    raise
+                raise RunError(f"{error}; then {e}" if kind is RunError else str(e)) from None
             finally:
-                self.lock.close()   # releases the flock
+                self.lock.close()   # releases the lock
+            if self.terminal and self.rows and self.step < self.cfg.total_timesteps:
+                say()   # end the refreshed progress line
         if kind is FloatingPointError:   # say what model.pt now holds
             raise FloatingPointError(f"{error} " + (
                 f"model.pt holds the last good iteration, step {self.last_good['global_step']:,}."
@@ -1455,6 +1503,35 @@ class RunFiles:
         if kind is not None and issubclass(kind, KeyboardInterrupt):   # a second signal
             raise Interrupted(self.how_to_continue(), self.stop["now"] or signal.SIGINT) from None
         return False
+
+
+FREE_SETTINGS = {"total_timesteps", "device", "torch_threads", "out"}   # a resume may change
+
+
+def own_run_problem(out, model, ckpt, rows, on_disk):
+    """Why the checkpoint ckpt (read from `model`) is not the run of the directory `out`, or
+    None: its settings must be those of config.json (`on_disk`) but where and how long it runs,
+    its step a row of metrics.csv (`rows`), and not behind the directory's own model.pt. The
+    one check of --resume and of the study's reuse."""
+    own = snapshot_path(out, 100)
+    differ = sorted(k for k in set(on_disk) | set(ckpt["config"]) if k not in FREE_SETTINGS
+                    and on_disk.get(k) != ckpt["config"].get(k))
+    ahead = load_checkpoint(own)["global_step"] if os.path.exists(own) and \
+        not os.path.samefile(model, own) else 0
+    step = ckpt["global_step"]
+    if differ:
+        return (f"is not the run of {os.path.join(out, 'config.json')}: they differ in "
+                f"{', '.join(differ)}; resume it in a directory of its own")
+    if not rows:
+        return f"has no metrics.csv rows beside it in {out}: it is not that directory's run"
+    if step not in [r["global_step"] for r in rows]:
+        return (f"is at step {step:,}, a step that {os.path.join(out, 'metrics.csv')} never "
+                "logged: it is not this directory's run")
+    if ahead > step:
+        return (f"is at step {step:,}, but its run went on to step {ahead:,} ({own}): "
+                "resuming would drop what came after; copy it into a new directory to branch "
+                "off there")
+    return None
 
 
 def state_of(part):
@@ -1587,7 +1664,12 @@ def load_checkpoint(path, device="cpu", fit=False):
         torch.Generator().set_state(ckpt["torch_rng"])
     except (TypeError, ValueError, KeyError, RuntimeError) as e:
         raise RunError(f"{path} holds a layout, settings or states that are not valid "
-                       f"({' '.join(first_line(e).split())})") from None
+                       f"({' '.join(str(e).split())[:300]})") from None
+    for part in ("agent", "rnd"):
+        if not all(isinstance(x, torch.Tensor) and bool(torch.isfinite(x).all())
+                   for x in ckpt[part].values()):
+            raise RunError(f"{path} holds NaN, inf or no tensor in its {part}'s weights: it is "
+                           "no model to evaluate or resume")
     if fit:
         agent, rnd = make_networks(cfg)
         parts = dict(agent=agent, rnd=rnd, opt=torch.optim.Adam(agent.parameters()),
@@ -1614,12 +1696,13 @@ def first_line(error):   # the gist of an error message: its first sentence
 
 
 def resume_dir(cfg, resume):
-    """The directory a resumed run goes on in: the one its model.pt lies in."""
-    where = os.path.dirname(resume) or "."
-    if cfg.out and os.path.abspath(cfg.out) != os.path.abspath(where):
+    """The directory a resumed run goes on in: the one its model.pt really lies in, through
+    any link, so that a link never makes one run write into another run's files."""
+    where = os.path.dirname(os.path.realpath(resume))
+    if cfg.out and os.path.realpath(cfg.out) != where:
         raise ValueError(f"--resume goes on in {where!r}, where its model.pt lies; "
                          f"drop --out {cfg.out!r}")
-    return cfg.out or where
+    return where
 
 
 def metrics_columns(scene):
@@ -1680,7 +1763,33 @@ def solved_at(rows, threshold=SOLVED_RETURN):
     return None
 
 
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+# The signals that stop a run, saving: SIGHUP (a dropped terminal) where the platform has it
+STOP_SIGNALS = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP")
+                     if hasattr(signal, name))
+
+
+def say(*args, file=None, **kw):
+    """print(), but a terminal that has gone (a dropped ssh session gives EIO) or a closed pipe
+    silences the rest of the output instead of raising: nothing printed can cost a save."""
+    name = "stderr" if file is sys.stderr else "stdout"
+    try:
+        print(*args, file=getattr(sys, name), flush=True, **kw)
+    except (OSError, ValueError):
+        with contextlib.suppress(OSError):
+            setattr(sys, name, open(os.devnull, "w"))
+
+
+def lock_exclusively(f):
+    """Lock the open file f for this process alone, or raise OSError if another holds it. The
+    operating system releases the lock when the process ends, however it ends."""
+    if fcntl is not None:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    elif msvcrt is not None:
+        f.seek(0)
+        msvcrt.locking(f.fileno(), msvcrt.LK_NBLCK, 1)
+    else:
+        warnings.warn("no file lock on this platform: do not run two processes on one run "
+                      "directory", stacklevel=2)
 
 
 @contextlib.contextmanager
@@ -1694,8 +1803,8 @@ def deferred_signals(flag):
         if flag["now"]:
             raise KeyboardInterrupt
         flag["now"] = signum
-        print(f"\n{signal.Signals(signum).name}: finishing this iteration and saving (again: "
-              "stop now, keep the last finished one)", file=sys.stderr, flush=True)
+        say(f"\n{signal.Signals(signum).name}: finishing this iteration and saving (again: "
+            "stop now, keep the last finished one)", file=sys.stderr)
 
     previous = {s: signal.signal(s, handler) for s in STOP_SIGNALS}
     try:
@@ -2117,18 +2226,33 @@ def for_algo(cfg, algo):
 
 
 def run_status(cfg):
-    """'done' (its model.pt and last metrics row are at total_timesteps), 'partial' (the same
-    settings, resumable) or 'new': may a study reuse this run?"""
-    out, model = run_dir(cfg), snapshot_path(run_dir(cfg), 100)
+    """May a study reuse the folder of cfg's run? 'new' (no model.pt there: trained afresh),
+    'partial' (this run, resumable), 'done' (this run, its model.pt and last metrics row at
+    total_timesteps), or else a sentence that says why the folder's run is not this one: it
+    makes the check of --resume (own_run_problem), and the study settings besides."""
+    out = run_dir(cfg)
+    model, config = snapshot_path(out, 100), os.path.join(out, "config.json")
+    metrics = os.path.join(out, "metrics.csv")
+    if not os.path.exists(model):
+        return "new"
     try:
-        same = read_config(os.path.join(out, "config.json")) == dataclasses.asdict(cfg)
-    except (OSError, RunError):
-        return "new"
-    if not same or not os.path.exists(model):
-        return "new"
-    rows = read_metrics(os.path.join(out, "metrics.csv"))
-    step = load_checkpoint(model)["global_step"]
-    return "done" if step >= cfg.total_timesteps and rows and rows[-1]["global_step"] == step \
+        ckpt, rows = load_checkpoint(model), read_metrics(metrics)
+        on_disk = read_config(config) if os.path.isfile(config) else None
+    except (OSError, RunError) as e:
+        return str(e)
+    if on_disk is None:
+        return f"{out} has a model.pt but no config.json"
+    if not os.path.isfile(metrics):
+        return f"{out} has a model.pt but no metrics.csv: its run cannot be counted"
+    differ = [f"{k} {on_disk.get(k)!r}, not {v!r}" for k, v in dataclasses.asdict(cfg).items()
+              if on_disk.get(k) != v]
+    if differ:
+        return f"{out} holds a run with other settings than the study's: {', '.join(differ)}"
+    problem = own_run_problem(out, model, ckpt, rows, on_disk)
+    if problem:
+        return f"its model.pt {problem}"
+    step = ckpt["global_step"]
+    return "done" if step >= cfg.total_timesteps and rows[-1]["global_step"] == step \
         else "partial"
 
 
@@ -2141,6 +2265,10 @@ def evaluation(out, episodes=100):
         saved = read_json(path)
     except (OSError, RunError):   # none yet, or damaged: it is only a cache
         saved = {}
+    rate = saved.get("success_rate", 0.0)
+    if not isinstance(rate, (int, float)) or isinstance(rate, bool) or not 0 <= rate <= 1:
+        raise RunError(f"{path}: success_rate must be a number in [0, 1], got {rate!r}; delete "
+                       "the file to evaluate the model again")
     if saved.get("global_step") != step or saved.get("episodes") != episodes:
         saved = dict(success_rate=evaluate(model, episodes)["success_rate"], global_step=step,
                      episodes=episodes)
@@ -2155,7 +2283,7 @@ def study_worker(stop, parent):
     global STUDY_STOP, STUDY_PARENT
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     STUDY_STOP, STUDY_PARENT = stop, parent
-    with contextlib.suppress(OSError, AttributeError):
+    with contextlib.suppress(OSError, AttributeError, TypeError):   # Linux only
         import ctypes
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)   # PR_SET_PDEATHSIG
     if os.getppid() != parent:   # it died before that
@@ -2181,50 +2309,72 @@ def study_job(cfg, scene):
     return "done", solved_at(rows), rows[-1]["wall_s"]
 
 
+STUDY_GRACE = 10.0   # s: after a stop signal, the longest the study waits for its runs to save
+
+
 def run_all(cfgs, jobs):
     """Trains (or resumes) every config, `jobs` runs at a time, each evaluated once at its end,
-    with a line as each run ends. Raises RunError, or Interrupted, naming the runs that did
-    not finish, if any did not."""
+    with a line as each run ends. A stop signal to the study, or to any of its workers, stops
+    all of it: each run saves, the queued ones do not start. Raises RunError, or Interrupted,
+    naming the runs that did not finish, if any did not."""
     context = multiprocessing.get_context("spawn")   # fresh processes: no torch state shared
-    stop, begin, unfinished = context.Event(), time.perf_counter(), []
+    stop, begin, unfinished, signals = context.Event(), time.perf_counter(), [], []
+    pool = ProcessPoolExecutor(jobs, context, initializer=study_worker,
+                               initargs=(stop, os.getpid()))
 
-    def on_signal(signum, frame):   # SIGTERM or SIGHUP to the study: as Ctrl-C to it
-        raise Interrupted("", signum)
-    previous = {s: signal.signal(s, on_signal) for s in STOP_SIGNALS[1:]}
+    def stop_all(again=False):   # the first time each run saves after its iteration; again:
+        stop.set()               # at once, the last finished iteration saved
+        for process in list(pool._processes.values()):
+            with contextlib.suppress(OSError):
+                if os.name == "posix":
+                    os.kill(process.pid, signal.SIGTERM if again else signal.SIGINT)
+                else:
+                    process.terminate()
+
+    def on_signal(signum, frame):   # a signal to the study: it stops, and says so
+        signals.append(signum)
+        stop_all(again=len(signals) > 1)
+    previous = {s: signal.signal(s, on_signal) for s in STOP_SIGNALS}
     try:
-        with ProcessPoolExecutor(jobs, context, initializer=study_worker,
-                                 initargs=(stop, os.getpid())) as pool:
-            futures = {pool.submit(study_job, cfg, get_scene(cfg.scene)): cfg for cfg in cfgs}
-            try:
-                for k, future in enumerate(as_completed(futures), 1):
-                    cfg, (status, solved, wall) = futures[future], future.result()
-                    if status != "done":
-                        unfinished.append(run_dir(cfg))
-                        continue
-                    eta = (time.perf_counter() - begin) / k * (len(cfgs) - k)
-                    got = f"reached {SOLVED_RETURN} at step {solved[0]:,}" if solved else \
-                        f"did not reach {SOLVED_RETURN}"
-                    print(f"[{k}/{len(cfgs)} done] {cfg.scene} {cfg.algo} seed {cfg.seed}: {got},"
-                          f" {wall:.0f} s | ETA {eta / 60:.1f} min", flush=True)
-            except KeyboardInterrupt as e:
-                stop.set()
-                if getattr(e, "signum", signal.SIGINT) != signal.SIGINT:   # Ctrl-C reaches
-                    for process in list(pool._processes.values()):   # the workers; SIGTERM not
-                        process.terminate()
-                raise Interrupted("finished runs are kept, and the same command resumes the "
-                                  "others", getattr(e, "signum", signal.SIGINT)) from None
-            except BrokenProcessPool:
-                unfinished = [run_dir(c) for f, c in futures.items() if not f.done() or
-                              f.exception() is not None]
-                raise RunError(f"a worker of the study died (killed from outside?); not "
-                               f"finished: {', '.join(unfinished)}; the same command resumes "
-                               "them") from None
+        futures = {pool.submit(study_job, cfg, get_scene(cfg.scene)): cfg for cfg in cfgs}
+        pending, k, deadline = set(futures), 0, math.inf
+        while pending:
+            finished, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+            for future in finished:
+                cfg, k = futures[future], k + 1
+                try:
+                    status, solved, wall = future.result()
+                except BrokenProcessPool:
+                    status = "killed"
+                if status != "done":
+                    unfinished.append(run_dir(cfg))
+                    if status == "interrupted" and not stop.is_set():   # a worker was
+                        stop_all()                                       # stopped: so is all
+                    continue
+                eta = (time.perf_counter() - begin) / k * (len(cfgs) - k)
+                got = f"reached {SOLVED_RETURN} at step {solved[0]:,}" if solved else \
+                    f"did not reach {SOLVED_RETURN}"
+                say(f"[{k}/{len(cfgs)} done] {cfg.scene} {cfg.algo} seed {cfg.seed}: {got}, "
+                    f"{wall:.0f} s | ETA {eta / 60:.1f} min")
+            if stop.is_set() and deadline == math.inf:
+                deadline = time.perf_counter() + STUDY_GRACE
+            if time.perf_counter() > deadline:   # a run that has not saved by now: ended
+                for process in list(pool._processes.values()):
+                    process.kill()
+                unfinished += [run_dir(futures[f]) for f in pending]
+                break
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
+        pool.shutdown(wait=not stop.is_set(), cancel_futures=True)
+    if signals:
+        raise Interrupted("finished runs are kept, and the same command resumes the others",
+                          signals[0])
     if unfinished:
-        raise RunError(f"{len(unfinished)} runs did not finish ({', '.join(unfinished)}): "
-                       "they were interrupted; the same command resumes them")
+        died = any(not os.path.exists(snapshot_path(out, 100)) for out in unfinished)
+        raise RunError(f"{len(unfinished)} runs did not finish ({', '.join(sorted(unfinished))})"
+                       f": they were {'stopped or killed' if died else 'interrupted'}; the same "
+                       "command resumes them")
 
 
 def random_success(scene, episodes=100, seed=0, decision_period=DECISION_PERIOD):
@@ -2248,7 +2398,12 @@ def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
     and the novelty maps, and returns the rows of the results table."""
     runs = {scene: study_runs(cfg, scene, seeds) for scene in scenes}
     every = [c for r in runs.values() for cs in r.values() for c in cs]
-    todo = [c for c in every if run_status(c) != "done"]
+    status = {run_dir(c): run_status(c) for c in every}   # every folder checked before any run
+    foreign = [why for why in status.values() if why not in ("new", "partial", "done")]
+    if foreign:
+        raise RunError(f"the study cannot count {len(foreign)} run folders, and trains nothing "
+                       f"until they are moved away: {'; '.join(foreign)}")
+    todo = [c for c in every if status[run_dir(c)] != "done"]
     print(f"the study: {len(every)} runs, {len(every) - len(todo)} of them done before "
           f"(reused), {len(todo)} to train, {jobs} at a time", flush=True)
     run_all(todo, jobs)
@@ -2702,9 +2857,10 @@ def main(argv=None):
                 fixed = set(given) - {"total_timesteps", "device", "torch_threads"}
                 if fixed:
                     raise ValueError(f"--resume keeps the run's settings; drop {sorted(fixed)}")
-                saved = load_checkpoint(args.resume)["config"]   # its device: this machine's
-                cfg = Config(**{**saved, "device": "auto", **given,
-                                "out": os.path.dirname(args.resume) or "."})
+                # its settings (run() reads and checks the checkpoint again under the lock);
+                # its device: this machine's
+                saved = load_checkpoint(args.resume)["config"]
+                cfg = Config(**{**saved, "device": "auto", **given, "out": ""})
             else:
                 cfg = Config(**given)
             out = run(cfg, resume=args.resume, overwrite=args.overwrite, quiet=args.quiet)

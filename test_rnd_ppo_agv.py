@@ -2194,9 +2194,9 @@ def study_command(tmp_path, total):
 def worker_pids(tmp_path, study):
     """The pids in the study's run.lock files, once both runs are training."""
     deadline, pids = time.time() + 60, []
-    while len(pids) < 2 and time.time() < deadline:
+    while len(pids) < 2 and time.time() < deadline:   # the two workers' pids, once each
         locks = list(tmp_path.glob("runs/*/run.lock"))
-        pids = [int(p.read_text()) for p in locks if p.read_text().strip().isdigit()]
+        pids = sorted({int(p.read_text()) for p in locks if p.read_text().strip().isdigit()})
         time.sleep(0.2)
     assert len(pids) == 2 and study.pid not in pids, pids
     return pids
@@ -2204,11 +2204,11 @@ def worker_pids(tmp_path, study):
 
 @slow
 def test_a_study_names_a_run_it_did_not_finish_and_ends_with_its_workers(tmp_path):
-    study = study_command(tmp_path, 150_000)   # a worker interrupted: no table, exit 1
+    study = study_command(tmp_path, 60_000)   # a worker interrupted: no table, exit 1
     os.kill(worker_pids(tmp_path, study)[0], signal.SIGINT)
     output, _ = study.communicate(timeout=120)
     assert study.returncode == 1 and "did not finish" in output and "| scene |" not in output
-    study = study_command(tmp_path, 150_000)   # kill -9 the study: its workers end with it
+    study = study_command(tmp_path, 60_000)   # kill -9 the study: its workers end with it
     pids = worker_pids(tmp_path, study)
     study.kill()
     study.wait()
@@ -2217,13 +2217,13 @@ def test_a_study_names_a_run_it_did_not_finish_and_ends_with_its_workers(tmp_pat
               for p in pids) and time.time() < deadline:
         time.sleep(0.2)
     assert time.time() < deadline, "the workers outlived their study"
-    study = study_command(tmp_path, 150_000)   # the same command goes on, each step once
+    study = study_command(tmp_path, 60_000)   # the same command goes on, each step once
     output, _ = study.communicate(timeout=300)
     assert study.returncode == 0 and "| simple_static | ppo |" in output, output
     for algo in agv.ALGOS:
         steps = [r["global_step"] for r in agv.read_metrics(
             next(tmp_path.glob(f"runs/simple_static__{algo}__s1__*/metrics.csv")))]
-        assert steps == sorted(set(steps)) and steps[-1] >= 150_000
+        assert steps == sorted(set(steps)) and steps[-1] >= 60_000
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -2244,3 +2244,257 @@ def test_cli_refuses_bad_study_and_resume_requests(argv, message, capsys, tmp_pa
         agv.main(argv)
     assert e.value.code == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "runs").exists()
+
+
+# --- Nothing lost, round three: each case of the hostile probe, and the rules behind them ---
+
+TINY_FLAGS = [f"--{k.replace('_', '-')}={v}" for k, v in TINY.items()]
+
+
+def rows_of(path):
+    return agv.read_metrics(path)
+
+
+@slow
+def test_a_dropped_terminal_saves_the_run_and_exits_129(tmp_path):
+    import pty
+    master, slave = pty.openpty()
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, agv.__file__, "--total-timesteps", "5000000",
+                             "--out", str(out), *TINY_FLAGS], stdin=slave, stdout=slave,
+                            stderr=slave, start_new_session=True)
+    os.close(slave)
+    deadline = time.time() + 60
+    while len(rows_of(out / "metrics.csv")) < 4 and time.time() < deadline:
+        os.read(master, 65536) if os.path.exists(out) else None
+        time.sleep(0.1)
+    os.close(master)   # the terminal goes: every write to it now fails with EIO
+    time.sleep(1.0)    # it goes on printing progress lines into the dead terminal
+    proc.send_signal(signal.SIGHUP)   # what a dropped session's processes receive
+    assert proc.wait(60) == 128 + signal.SIGHUP
+    step = torch.load(out / "model.pt", weights_only=True)["global_step"]
+    assert step == rows_of(out / "metrics.csv")[-1]["global_step"] > 0
+    assert (out / "curves.png").exists()
+
+
+def test_a_linked_model_pt_resumes_its_own_run_and_never_writes_another_s(finished_run,
+                                                                         tmp_path):
+    a, b = copy_run(finished_run, tmp_path / "A"), copy_run(finished_run, tmp_path / "B")
+    (b / "model.pt").unlink()
+    (b / "model.pt").symlink_to(a / "model.pt")   # B's model.pt is A's
+    own = lambda: {k: v for k, v in files_of(b).items() if k != "model.pt"}   # A's, linked
+    before = own()
+    step = torch.load(a / "model.pt", weights_only=True)["global_step"]
+    assert agv.main(["--resume", str(b / "model.pt"), "--total-timesteps", str(step + 128),
+                     "--quiet"]) == 0
+    assert own() == before and (b / "model.pt").is_symlink()   # B is as it was
+    assert rows_of(a / "metrics.csv")[-1]["global_step"] == step + 128   # A went on, in A
+    assert agv.main(["--resume", str(a / "model.pt"), "--total-timesteps", str(step + 256),
+                     "--quiet"]) == 0   # and A's own run is still its own
+
+
+def test_a_checkpoint_is_read_under_the_lock_so_a_second_resume_never_cuts_the_first_back(
+        finished_run, tmp_path, monkeypatch):
+    run = copy_run(finished_run, tmp_path / "run")
+    model, real_take = str(run / "model.pt"), agv.RunFiles.take_lock
+    step = torch.load(model, weights_only=True)["global_step"]
+    cfg = agv.Config(**torch.load(model, weights_only=True)["config"])
+    other = []
+
+    def slow_lock(self):   # between our first read and our lock, another resume runs
+        if not other:
+            other.append("runs")
+            agv.run(dataclasses.replace(cfg, total_timesteps=step + 256, out=""), resume=model,
+                    quiet=True)
+        real_take(self)
+    monkeypatch.setattr(agv.RunFiles, "take_lock", slow_lock)
+    with pytest.raises(agv.RunError, match="at or past total_timesteps"):
+        agv.run(dataclasses.replace(cfg, total_timesteps=step + 128, out=""), resume=model,
+                quiet=True)
+    steps = [r["global_step"] for r in rows_of(run / "metrics.csv")]
+    assert steps[-1] == step + 256 and steps == sorted(set(steps))   # nothing cut back
+
+
+def study_folders(tmp_path, monkeypatch, seeds=1):
+    monkeypatch.chdir(tmp_path)
+    cfg = agv.Config(**{**TINY, "total_timesteps": 64 + 128})
+    agv.compare(cfg, ["simple_static"], seeds=seeds, jobs=2)
+    return cfg, {a: type(tmp_path)("runs", f"simple_static__{a}__s1{agv.study_tag(cfg)}")
+                 for a in agv.ALGOS}   # relative, as the study names them
+
+
+def test_the_study_refuses_a_folder_that_is_not_its_run_before_training_anything(
+        tmp_path, monkeypatch):
+    cfg, runs = study_folders(tmp_path, monkeypatch)
+    (runs["rnd_ppo"] / "model.pt").write_bytes((runs["ppo"] / "model.pt").read_bytes())
+    config = json.loads((runs["rnd_ppo_count"] / "config.json").read_text())
+    (runs["rnd_ppo_count"] / "config.json").write_text(json.dumps({**config, "beta": 3.0}))
+    (runs["ppo"] / "metrics.csv").unlink()
+    with pytest.raises(agv.RunError) as e:
+        agv.compare(cfg, ["simple_static"], seeds=2, jobs=2)
+    text = str(e.value)
+    assert "cannot count 3 run folders" in text and "--resume" not in text
+    assert f"{runs['rnd_ppo']}" in text and "differ in algo" in text   # a foreign model.pt
+    assert "beta 3.0, not 2.0" in text                                  # edited settings
+    assert f"{runs['ppo']} has a model.pt but no metrics.csv" in text   # a file gone
+    assert not list(tmp_path.glob("runs/*__s2*"))   # nothing trained meanwhile
+
+
+def test_a_run_of_before_the_arms_is_never_counted_under_the_paper_s_arm(tmp_path, monkeypatch):
+    cfg, runs = study_folders(tmp_path, monkeypatch)
+    config = json.loads((runs["rnd_ppo"] / "config.json").read_text())
+    (runs["rnd_ppo"] / "config.json").write_text(json.dumps({**config, "episodic_cell": 2.0}))
+    assert "episodic_cell 2.0, not 0.0" in agv.run_status(dataclasses.replace(
+        agv.for_algo(cfg, "rnd_ppo"), seed=1, out=str(runs["rnd_ppo"])))
+
+
+def test_a_bad_eval_json_is_refused_in_one_line_naming_the_file(tmp_path, monkeypatch):
+    cfg, runs = study_folders(tmp_path, monkeypatch)
+    path = runs["ppo"] / "eval.json"
+    good = json.loads(path.read_text())
+    for bad in ("high", 5.0, -0.1, True):
+        path.write_text(json.dumps({**good, "success_rate": bad}))
+        with pytest.raises(agv.RunError, match=r"eval.json: success_rate must be a number in "
+                                                r"\[0, 1\]"):
+            agv.evaluation(str(runs["ppo"]))
+
+
+def study_stops_at(tmp_path, signals):
+    study = study_command(tmp_path, 5_000_000)
+    pids = worker_pids(tmp_path, study)
+    start = time.time()
+    for k, signum in enumerate(signals):
+        if k:
+            time.sleep(2.5)
+        study.send_signal(signum)   # to the study's own process only (kill -INT)
+    output, _ = study.communicate(timeout=60)
+    took = time.time() - start - 2.5 * (len(signals) - 1)
+    deadline = time.time() + 10
+    while any(os.path.exists(f"/proc/{p}") and "Z" not in open(f"/proc/{p}/stat").read().split()[2]
+              for p in pids) and time.time() < deadline:
+        time.sleep(0.2)
+    assert time.time() < deadline, "the workers outlived their study"
+    for model in tmp_path.glob("runs/*/model.pt"):   # each run saved what it had finished
+        steps = rows_of(model.parent / "metrics.csv")
+        assert torch.load(model, weights_only=True)["global_step"] == steps[-1]["global_step"]
+    return study.returncode, took, output
+
+
+@slow
+def test_a_signal_to_the_study_alone_stops_all_of_it_saving_within_ten_seconds(tmp_path):
+    code, took, output = study_stops_at(tmp_path, [signal.SIGINT])
+    assert code == 130 and took < agv.STUDY_GRACE + 5 and "| scene |" not in output
+
+
+@slow
+def test_a_second_signal_to_the_study_ends_it_too(tmp_path):
+    code, took, output = study_stops_at(tmp_path, [signal.SIGINT, signal.SIGINT])
+    assert code == 130 and took < agv.STUDY_GRACE + 5
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--hidden", "1000000000"], "would need about"),
+    (["--rnd-k", "1000000000"], "would need about"),
+    (["--rnd-hidden", "1000000000"], "would need about"),
+    (["--num-steps", "1000000000"], "would need about"),
+    (["--num-envs", "100000000"], "would need about"),
+    (["--torch-threads", "100000000"], "torch_threads must lie in [1, 1024]"),
+    (["--lr", "1e300"], "lr must fit a float32"),
+    (["--clip-eps", "1e308"], "clip_eps must fit a float32"),
+    (["--ent-coef", "1e-45"], "ent_coef must fit a float32"),
+])
+def test_sizes_and_floats_out_of_range_are_refused_before_anything_is_built(
+        argv, message, capsys, tmp_path, monkeypatch):
+    built = []
+    monkeypatch.setattr(agv, "AGVArena", lambda *a, **k: built.append(1))
+    with pytest.raises(SystemExit) as e:
+        agv.main(argv + ["--out", str(tmp_path / "run")])
+    assert e.value.code == 2 and message in capsys.readouterr().err
+    assert not built and not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("damage, message", [
+    (lambda c: c["config"].update(hidden=10 ** 12), "would need about"),
+    (lambda c: c["scene"].update(max_steps=10 ** 15), "max_steps at most 100,000"),
+    (lambda c: c["agent"][next(iter(c["agent"]))].fill_(float("nan")), "NaN, inf or no tensor"),
+])
+def test_a_model_pt_with_impossible_numbers_is_refused_in_one_line(damage, message,
+                                                                   finished_run, tmp_path,
+                                                                   capsys):
+    run = copy_run(finished_run, tmp_path / "run")
+    ckpt = torch.load(run / "model.pt", weights_only=True)
+    damage(ckpt)
+    torch.save(ckpt, run / "model.pt")
+    for action in (["--eval", str(run / "model.pt"), "--episodes", "1"],
+                   ["--resume", str(run / "model.pt"), "--total-timesteps", "100000"]):
+        assert agv.main(action) == 1
+        line = one_error_line(capsys)
+        assert message in line and str(run / "model.pt") in line
+
+
+def test_a_full_disk_mid_row_names_metrics_csv_first_and_leaves_no_half_row(tmp_path,
+                                                                           monkeypatch):
+    real_open, real_atomic, calls = open, agv.write_atomic, []
+
+    class HalfWrite:
+        def __init__(self, f):
+            self.f = f
+
+        def __getattr__(self, name):
+            return getattr(self.f, name)
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return self.f.__exit__(*exc)
+
+        def write(self, text):   # the disk fills up halfway through the row
+            self.f.write(text[:len(text) // 2])
+            self.f.flush()
+            raise OSError(agv.errno.ENOSPC, "No space left on device")
+
+    def full_at_the_second_row(path, mode="r", *args, **kw):
+        f = real_open(path, mode, *args, **kw)
+        if str(path).endswith("metrics.csv") and mode == "a":
+            calls.append(1)
+            if len(calls) == 2:
+                return HalfWrite(f)
+        return f
+
+    def disk_full(path, write):
+        if calls[1:] and path.endswith("model.pt"):
+            raise agv.RunError(f"cannot write {path}: no space left on the device")
+        return real_atomic(path, write)
+    monkeypatch.setattr(agv, "open", full_at_the_second_row, raising=False)
+    monkeypatch.setattr(agv, "write_atomic", disk_full)
+    with pytest.raises(agv.RunError) as e:
+        agv.run(tiny_config(tmp_path, total_timesteps=64 + 4 * 128), quiet=True)
+    assert str(e.value).startswith(f"cannot write {tmp_path / 'metrics.csv'}: no space left")
+    assert "then cannot write" in str(e.value) and "model.pt" in str(e.value)
+    text = (tmp_path / "metrics.csv").read_text()
+    assert text.endswith("\n") and len(rows_of(tmp_path / "metrics.csv")) == 1
+
+
+def test_how_to_continue_quotes_a_path_that_holds_a_space(tmp_path):
+    out = agv.run(tiny_config(tmp_path / "my runs" / "a b", total_timesteps=64 + 128),
+                  quiet=True)
+    files = agv.RunFiles(agv.Config(out=out), True)
+    files.last_good = {"global_step": 192}
+    line = files.how_to_continue()
+    assert line.endswith(f"--resume '{os.path.join(out, 'model.pt')}'")
+
+
+@slow
+def test_the_file_imports_and_runs_where_there_is_no_fcntl_and_no_sighup(tmp_path):
+    """Windows has neither: the file must import, print --help and train there."""
+    prelude = ("import sys, signal, runpy; sys.modules['fcntl'] = None; del signal.SIGHUP; "
+               "sys.argv = ['rnd_ppo_agv.py'] + sys.argv[1:]; "
+               f"runpy.run_path({agv.__file__!r}, run_name='__main__')")
+    for argv in (["--help"], ["--total-timesteps", "320", "--out", str(tmp_path / "r"),
+                              "--quiet", *TINY_FLAGS]):
+        done = subprocess.run([sys.executable, "-c", prelude, *argv], capture_output=True,
+                              text=True, timeout=120)
+        assert done.returncode == 0, done.stderr
+    assert "no file lock on this platform" in done.stderr
+    assert rows_of(tmp_path / "r" / "metrics.csv")[-1]["global_step"] == 320
