@@ -749,7 +749,8 @@ def total_loss(agent, mb, cfg):
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
     policy_loss = ppo_loss(logp, mb["logp"], adv, cfg.clip_eps)
     value_loss = 0.5 * (agent.value(mb["s_hat"]) - mb["ret"]).pow(2).sum(-1).mean()
-    entropy = pi.entropy().sum(-1).mean()   # the same in every state: the std is
+    # the entropy is the same in every state (so is the std): one Normal's, not a batch's
+    entropy = torch.distributions.Normal(0.0, agent.std(), validate_args=False).entropy().sum()
     loss = (policy_loss + cfg.vf_coef * value_loss - cfg.ent_coef * entropy
             + cfg.bound_coef * bounds_loss(pi.mean))
     return loss, dict(policy_loss=policy_loss, value_loss=value_loss, entropy=entropy, logp=logp)
@@ -928,7 +929,7 @@ def ppo_update(agent, opt, data, cfg, rng):
             loss, terms = total_loss(agent, mb, cfg)
             opt.zero_grad()
             loss.backward()
-            nn.utils.clip_grad_norm_(agent.parameters(), cfg.max_grad_norm)
+            nn.utils.clip_grad_norm_(agent.parameters(), cfg.max_grad_norm, foreach=True)
             opt.step()
             steps.append({k: x.detach() for k, x in terms.items()} | {"logp_old": mb["logp"]})
         epochs.append(steps)

@@ -326,9 +326,10 @@ def test_observation_layout_at_the_start():
         np.testing.assert_allclose(rays[k], [0, 1, 0, 4.5 / 8], rtol=1e-6)
     # ray 5 points at -z: the wall at 10 m is beyond the 8 m ray: nothing hit
     np.testing.assert_array_equal(rays[5], [0, 0, 1, 1])
-    # ray 10 (heading - 60 degrees) hits the wall at x = 10: 10 / cos(30 deg) > 8, nothing;
-    # ray 3 at 90 + 108 = 198 degrees hits the wall x = -10 at 10 / cos(18 deg) > 8, nothing
-    np.testing.assert_array_equal(rays[3], [0, 0, 1, 1])
+    # ray 10 (heading - 60 degrees) would hit the wall x = 10 at 10 / cos(30 deg) > 8: nothing;
+    # ray 3 at 90 + 108 = 198 degrees would hit the wall x = -10 at 10 / cos(18 deg) > 8, nothing
+    for k in (10, 3):
+        np.testing.assert_array_equal(rays[k], [0, 0, 1, 1])
 
 
 def test_ray_k_points_at_k_times_36_degrees_and_the_forward_rays_20_apart():
@@ -1077,7 +1078,11 @@ def test_metrics_diagnose_the_policy_and_the_reward_scales(tmp_path):
         var = ckpt[f"{name}_norm"]["rms"]["var"].item()
         assert last[f"{name}_scale"] == pytest.approx(math.sqrt(var + 1e-8), rel=1e-5)
         assert last[f"{name}_hat_max"] > 0
-    assert all(r["explained_var"] <= 1 for r in rows)
+    assert all(math.isfinite(r["explained_var"]) for r in rows)
+    ret = np.array([1.0, 2.0, 4.0])   # the critic's score: 1 perfect, 0 the mean, < 0 worse
+    assert agv.explained_variance(ret, ret) == 1.0
+    assert agv.explained_variance(ret, np.full(3, ret.mean())) == pytest.approx(0.0)
+    assert agv.explained_variance(ret, ret[::-1]) < 0
     ppo = agv.read_metrics(os.path.join(agv.run(tiny_config(tmp_path / "ppo", algo="ppo"),
                                                   quiet=True), "metrics.csv"))
     assert all(math.isnan(r["r_i_scale"]) and r["r_i_hat_max"] == 0 for r in ppo)
@@ -1442,8 +1447,8 @@ def test_curves_start_at_20_episodes_with_the_4_8_line_labelled_and_lengths_from
     agv.plot_curves(rows, str(tmp_path / "c.png"), "a run")
     ax_r, ax_l = figures[0].axes[:2]
     for ax in (ax_r, ax_l):
-        (line,) = [line for line in ax.get_lines() if line.get_label() != agv.SOLVED_RETURN and
-                   not line.get_label().startswith("return 4.8")]
+        (line,) = [line for line in ax.get_lines()
+                   if not line.get_label().startswith(f"return {agv.SOLVED_RETURN}")]
         y = line.get_ydata()
         assert np.isnan(y[:3]).all() and not np.isnan(y[3:]).any()
     assert ax_l.get_ylim()[0] == 0 and (tmp_path / "c.png").stat().st_size > 0
@@ -1578,8 +1583,9 @@ def test_a_new_run_refuses_a_folder_that_holds_a_run(finished_run, tmp_path, cap
     assert agv.main(argv + ["--total-timesteps", "500", "--overwrite"]) == 0
     rows = agv.read_metrics(run / "metrics.csv")
     assert [r["global_step"] for r in rows] == [64 + 128 * k for k in range(1, 5)]
-    assert not list(run.glob("model_*pct.pt")) or all(   # old snapshots gone; new ones are ours
-        torch.load(p, weights_only=True)["global_step"] <= 576 for p in run.glob("model_*pct.pt"))
+    snapshots = list(run.glob("model_*pct.pt"))   # the old ones gone, three new ones its own
+    assert len(snapshots) == 3 and all(
+        torch.load(p, weights_only=True)["global_step"] <= 576 for p in snapshots)
 
 
 def test_resume_goes_on_in_the_folder_of_its_model_pt(finished_run, tmp_path, monkeypatch):
