@@ -2648,8 +2648,9 @@ def explain_lines(record, cfg, total):
                 f"{stats(record['r_i'] / record['episodic_factor'])}",
                 f"after N_pre = {cfg.n_pre} Adam steps of f_hat: {stats(after)}"]
         if cfg.episodic_cell:
-            text += [f"(ours) r_i divided by the root of this episode's visits to the AGV's "
-                     f"{cfg.episodic_cell:g} m cell:", f"  1 / sqrt(visits) "
+            text += [f"(the count, beyond the paper) r_i divided by the root of this "
+                     f"episode's visits to the AGV's {cfg.episodic_cell:g} m cell:",
+                     "  1 / sqrt(visits) "
                      f"{stats(record['episodic_factor'])}", f"  r_i then {stats(record['r_i'])}"]
     else:
         text = ["PPO: no intrinsic reward, the predictor is not trained (r_i = 0)"]

@@ -1036,13 +1036,7 @@ def test_a_run_from_before_the_arms_resumes_and_evaluates_with_its_count(tmp_pat
     episodic_cell 2) and no decision_period: it resumes and evaluates as what it was."""
     out = agv.run(tiny_config(tmp_path, algo="rnd_ppo", episodic_cell=2.0,
                               total_timesteps=64 + 128), quiet=True)
-    ckpt = torch.load(os.path.join(out, "model.pt"), weights_only=True)
-    del ckpt["config"]["decision_period"]   # as a model.pt written before the setting was
-    torch.save(ckpt, os.path.join(out, "model.pt"))
-    with open(os.path.join(out, "config.json")) as f:
-        saved = {k: v for k, v in json.load(f).items() if k != "decision_period"}
-    with open(os.path.join(out, "config.json"), "w") as f:
-        json.dump(saved, f)
+    written_before(out, "decision_period")
     cfg = agv.load_policy(os.path.join(out, "model.pt"))[0]
     assert (cfg.algo, cfg.episodic_cell, cfg.decision_period) == ("rnd_ppo", 2.0, 5)
     counts, real = [], agv.EpisodicCount
@@ -1198,16 +1192,22 @@ def test_episodic_cell_multiplies_r_i_by_that_factor_before_line_13_and_is_off_a
         agv.validate(agv.Config(episodic_cell=0.01))
 
 
+def written_before(out, setting):
+    """The run in `out` as a run written before `setting` existed: neither its model.pt nor
+    its config.json holds it."""
+    ckpt = torch.load(os.path.join(out, "model.pt"), weights_only=True)
+    del ckpt["config"][setting]
+    torch.save(ckpt, os.path.join(out, "model.pt"))
+    with open(os.path.join(out, "config.json")) as f:
+        saved = {k: v for k, v in json.load(f).items() if k != setting}
+    with open(os.path.join(out, "config.json"), "w") as f:
+        json.dump(saved, f)
+
+
 def test_a_model_from_before_the_episodic_count_resumes_and_evaluates_without_it(tmp_path):
     cfg = tiny_config(tmp_path, episodic_cell=0.0, total_timesteps=64 + 128)
     out = agv.run(cfg, quiet=True)
-    ckpt = torch.load(os.path.join(out, "model.pt"), weights_only=True)
-    del ckpt["config"]["episodic_cell"]   # as a model.pt written before the setting was
-    torch.save(ckpt, os.path.join(out, "model.pt"))
-    with open(os.path.join(out, "config.json")) as f:
-        saved = {k: v for k, v in json.load(f).items() if k != "episodic_cell"}
-    with open(os.path.join(out, "config.json"), "w") as f:
-        json.dump(saved, f)
+    written_before(out, "episodic_cell")
     assert agv.load_policy(os.path.join(out, "model.pt"))[0].episodic_cell == 0.0
     assert agv.main(["--resume", os.path.join(out, "model.pt"), "--total-timesteps",
                      str(64 + 2 * 128), "--quiet"]) == 0
@@ -1621,15 +1621,15 @@ def test_the_learning_rate_stays_or_with_lr_decay_falls_linearly_to_0(tmp_path):
     assert rows[-1]["lr"] == cfg.lr   # the last iteration of a constant schedule: no decay
 
 
-def test_extending_a_run_follows_the_new_length_and_renames_old_snapshots(finished_run, tmp_path):
-    run = copy_run(finished_run, tmp_path / "e")
+def test_extending_a_run_follows_the_new_length_and_renames_old_snapshots(tmp_path):
+    run = tmp_path / "e"   # lr_decay: a schedule that depends on the length
+    agv.run(tiny_config(run, total_timesteps=64 + 8 * 128, lr_decay=True), quiet=True)
     old = agv.read_metrics(run / "metrics.csv")
     step0 = old[-1]["global_step"]
     steps = {p.name: torch.load(p, weights_only=True)["global_step"]
              for p in run.glob("model_*pct.pt")}
     cfg = agv.Config(**{**torch.load(run / "model.pt", weights_only=True)["config"],
-                        "total_timesteps": 64 + 16 * 128, "out": str(run),
-                        "lr_decay": True})   # a schedule that depends on the length
+                        "total_timesteps": 64 + 16 * 128, "out": str(run)})
     agv.run(cfg, resume=str(run / "model.pt"), quiet=True)
     rows = agv.read_metrics(run / "metrics.csv")
     for r in rows[len(old):]:   # as if planned that long: lr of the new length's schedule
@@ -1830,7 +1830,8 @@ def test_run_status_tells_done_partial_and_new(tmp_path, monkeypatch):
     monkeypatch.setattr(agv.RunFiles, "log", real)
     agv.run(cfg, resume=os.path.join(cfg.out, "model.pt"), quiet=True)
     assert agv.run_status(cfg) == "done"
-    assert agv.run_status(dataclasses.replace(cfg, beta=0.3)) == "new"
+    assert "other settings than the study's: beta 2.0, not 0.3" in agv.run_status(
+        dataclasses.replace(cfg, beta=0.3))   # not its run: refused by the study, never counted
 
 
 def test_intervals_are_wilson_s_and_a_bootstrap_of_the_median():
