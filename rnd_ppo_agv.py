@@ -161,8 +161,8 @@ class Config:
                               "Eq. (2) gives it (ML-Agents' way)", DIFFER)
     adv_norm: bool = _setting(False, "normalise each minibatch's advantages (the PPO "
                               "implementation details; not in the paper)", RESEARCH)
-    lr_decay: bool = _setting(False, "decay the step sizes linearly to 0 (not in the paper; "
-                              "ML-Agents' default)", DIFFER)
+    lr_decay: bool = _setting(False, "decay the policy's step size linearly to 0 (not in the "
+                              "paper; ML-Agents' default)", DIFFER)
     episodic_cell: float = _setting(None, "side (m) of the cells of r_i's episodic count: r_i "
                                     "/ sqrt(decisions in the cell this episode); 0: off "
                                     "(rnd_ppo_count: 2)", RESEARCH)
@@ -1376,8 +1376,12 @@ class RunFiles:
         try:
             lock_exclusively(self.lock)
         except OSError:
-            self.lock.seek(0)
-            other, self.lock = self.lock.read().strip() or "?", self.lock.close()
+            try:
+                self.lock.seek(0)
+                other = self.lock.read().strip() or "?"
+            except OSError:   # Windows: the locked byte cannot be read
+                other = "?"
+            self.lock = self.lock.close()
             raise RunError(f"{self.out} is being written by another process (pid {other}); "
                            "wait for it to end, or stop it") from None
         self.lock.truncate(0)
@@ -1429,14 +1433,13 @@ class RunFiles:
         before, self.step = self.step, global_step
         self.rows.append(row)
         try:
-            with open(self.metrics, "a") as f:
-                size = f.tell()
+            with open(self.metrics, "ab", buffering=0) as f:
+                size = f.seek(0, os.SEEK_END)
                 try:
-                    f.write(metrics_line(row, self.columns))
-                    f.flush()
+                    f.write(metrics_line(row, self.columns).encode())
                 except OSError:   # a full disk mid-row: no half row is left behind
                     with contextlib.suppress(OSError):
-                        f.truncate(size)
+                        os.ftruncate(f.fileno(), size)
                     raise
         except OSError as e:
             raise RunError(f"cannot write {self.metrics}: " + ("no space left on the device"
@@ -1491,7 +1494,7 @@ class RunFiles:
             except RunError as e:
                 if kind is None:
                     raise
-                raise RunError(f"{error}; then {e}" if kind is RunError else str(e)) from None
+                raise RunError(f"{error or kind.__name__}; then {e}") from None
             finally:
                 self.lock.close()   # releases the lock
             if self.terminal and self.rows and self.step < self.cfg.total_timesteps:
@@ -1807,7 +1810,8 @@ def deferred_signals(flag):
         say(f"\n{signal.Signals(signum).name}: finishing this iteration and saving (again: "
             "stop now, keep the last finished one)", file=sys.stderr)
 
-    previous = {s: signal.signal(s, handler) for s in STOP_SIGNALS}
+    previous = {s: signal.signal(s, handler) for s in STOP_SIGNALS
+                if s == signal.SIGINT or signal.getsignal(s) is not signal.SIG_IGN}   # nohup
     try:
         yield flag
     finally:
@@ -2223,6 +2227,8 @@ def study_runs(cfg, scene, seeds):
 def for_algo(cfg, algo):
     """cfg for `algo`: where cfg holds its own algorithm's default (ALGO_DEFAULTS), algo's."""
     own = {k: v[algo] for k, v in ALGO_DEFAULTS.items() if getattr(cfg, k) == v[cfg.algo]}
+    if algo != "rnd_ppo_count":   # the count is that arm's alone, whatever cfg says
+        own["episodic_cell"] = 0.0
     return dataclasses.replace(cfg, algo=algo, **own)
 
 
@@ -2246,7 +2252,7 @@ def run_status(cfg):
     if not os.path.isfile(metrics):
         return f"{out} has a model.pt but no metrics.csv: its run cannot be counted"
     differ = [f"{k} {on_disk.get(k)!r}, not {v!r}" for k, v in dataclasses.asdict(cfg).items()
-              if on_disk.get(k) != v]
+              if on_disk.get(k) != v and (k == "total_timesteps" or k not in FREE_SETTINGS)]
     if differ:
         return f"{out} holds a run with other settings than the study's: {', '.join(differ)}"
     problem = own_run_problem(out, model, ckpt, rows, on_disk)
@@ -2266,15 +2272,15 @@ def evaluation(out, episodes=100):
         saved = read_json(path)
     except (OSError, RunError):   # none yet, or damaged: it is only a cache
         saved = {}
-    rate = saved.get("success_rate", 0.0)
-    if not isinstance(rate, (int, float)) or isinstance(rate, bool) or not 0 <= rate <= 1:
-        raise RunError(f"{path}: success_rate must be a number in [0, 1], got {rate!r}; delete "
-                       "the file to evaluate the model again")
     if saved.get("global_step") != step or saved.get("episodes") != episodes:
         saved = dict(success_rate=evaluate(model, episodes)["success_rate"], global_step=step,
                      episodes=episodes)
         write_atomic(path, lambda f: f.write(json.dumps(saved).encode()))
-    return saved["success_rate"]
+    rate = saved["success_rate"]   # of this very model: used only if it is a rate
+    if not isinstance(rate, (int, float)) or isinstance(rate, bool) or not 0 <= rate <= 1:
+        raise RunError(f"{path}: success_rate must be a number in [0, 1], got {rate!r}; delete "
+                       "the file to evaluate the model again")
+    return rate
 
 
 def study_worker(stop, parent):
@@ -2283,6 +2289,8 @@ def study_worker(stop, parent):
     kernel sends SIGTERM when the study's process dies (Linux), and run() saves on SIGTERM."""
     global STUDY_STOP, STUDY_PARENT
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if hasattr(os, "setpgrp"):   # a terminal's Ctrl-C reaches the study alone, which passes
+        os.setpgrp()             # it on once: each run then finishes its iteration
     STUDY_STOP, STUDY_PARENT = stop, parent
     with contextlib.suppress(OSError, AttributeError, TypeError):   # Linux only
         import ctypes
@@ -2329,7 +2337,7 @@ def run_all(cfgs, jobs):
             with contextlib.suppress(OSError):
                 if os.name == "posix":
                     os.kill(process.pid, signal.SIGTERM if again else signal.SIGINT)
-                else:
+                elif again:   # Windows: no signal to pass on; the runs stop at the deadline
                     process.terminate()
 
     def on_signal(signum, frame):   # a signal to the study: it stops, and says so
@@ -2347,6 +2355,10 @@ def run_all(cfgs, jobs):
                     status, solved, wall = future.result()
                 except BrokenProcessPool:
                     status = "killed"
+                except Exception as e:   # a run's own fault: named, the others go on
+                    status = "failed"
+                    say(f"{cfg.scene} {cfg.algo} seed {cfg.seed}: {first_line(e)}",
+                        file=sys.stderr)
                 if status != "done":
                     unfinished.append(run_dir(cfg))
                     if status == "interrupted" and not stop.is_set():   # a worker was
@@ -2405,8 +2417,8 @@ def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
         raise RunError(f"the study cannot count {len(foreign)} run folders, and trains nothing "
                        f"until they are moved away: {'; '.join(foreign)}")
     todo = [c for c in every if status[run_dir(c)] != "done"]
-    print(f"the study: {len(every)} runs, {len(every) - len(todo)} of them done before "
-          f"(reused), {len(todo)} to train, {jobs} at a time", flush=True)
+    say(f"the study: {len(every)} runs, {len(every) - len(todo)} of them done before "
+        f"(reused), {len(todo)} to train, {jobs} at a time")
     run_all(todo, jobs)
     os.makedirs(fig_dir, exist_ok=True)
     table = []
@@ -2437,8 +2449,8 @@ def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
                                        for m in ms),
                               success=np.mean([evaluation(run_dir(c)) for c in by_algo[algo]])))
         trained = sum(c in todo for cs in by_algo.values() for c in cs)
-        print(f"{scene}: {trained} runs trained, {len(ALGOS) * seeds - trained} reused; figures in "
-              f"{fig_dir}/", flush=True)
+        say(f"{scene}: {trained} runs trained, {len(ALGOS) * seeds - trained} reused; figures in "
+            f"{fig_dir}/")
     return table
 
 
@@ -2480,8 +2492,8 @@ def results_markdown(table):
         median, m_low, m_high = bootstrap_median(got + [math.inf] * (r["seeds"] - len(got)))
         steps = f"{mega(median)} ({mega(m_low)} to {mega(m_high)})" if got else \
             f"- (none within {r['budget'] / 1e6:g}M)"
-        paper = f"{r['paper'] / 1e6:.2f}M" if r.get("paper") else \
-            "not within 1M" if r["scene"] in PAPER_STEPS else "not in the paper"
+        paper = f"{r['paper'] / 1e6:.2f}M" if r.get("paper") else "not within 1M" if \
+            r["algo"] in PAPER_STEPS.get(r["scene"], {}) else "not in the paper"
         final = ["-" if math.isnan(r[k]) else f"{r[k]:.{d}f}" for k, d in (("final_return", 2),
                                                                            ("final_len", 0))]
         algo = r["algo"] + (" (beyond the paper)" if "beyond" in ALGO_LABELS[r["algo"]] else "")
@@ -2507,9 +2519,9 @@ def write_readme_results(markdown, readme="README.md"):
 # Benchmark (--benchmark)
 # =============================================================================================
 
-def benchmark_env(scene, num_envs, decisions=300, seed=0):
+def benchmark_env(scene, num_envs, decisions=300, seed=0, period=DECISION_PERIOD):
     """Env steps per second (decisions x copies) under uniform random actions, obs included."""
-    arena = AGVArena(scene, num_envs, seed=seed)
+    arena = AGVArena(scene, num_envs, seed=seed, decision_period=period)
     arena.reset()
     actions = np.random.default_rng(seed).uniform(-1, 1, (decisions, num_envs, 2))
     start = time.perf_counter()
@@ -2522,7 +2534,7 @@ def benchmark_env(scene, num_envs, decisions=300, seed=0):
 PHASES = {"env: physics": (AGVArena, "step"), "env: rays and observation": (AGVArena, "_observe"),
           "policy (line 5)": ("collect",), "predictor (lines 7-12)": ("train_predictor",),
           "PPO update (lines 17-20)": ("ppo_update",), "run files": (RunFiles, "log")}
-OTHER = "other lines (6, 13-16, count)"   # the rest of the loop, the episodic count included
+OTHER = "other lines (6, 13-16, count)"   # the rest of the loop, rnd_ppo_count's count too
 
 
 def timed_run(cfg, timed=True):
@@ -2566,20 +2578,21 @@ def timed_run(cfg, timed=True):
 
 
 def benchmark(cfg, train_steps=51_200):
-    """--benchmark: env steps/s; where a training iteration's time goes, for both algorithms;
+    """--benchmark: env steps/s; where a training iteration's time goes, for the three arms;
     training steps/s with nothing timed inside, at 16, 32 and 64 envs of as many decisions."""
     import matplotlib
     validate(cfg)
-    print(f"machine: {os.cpu_count()} cores; torch {torch.__version__} on {cfg.torch_threads} "
-          f"thread(s), numpy {np.__version__}, pymunk {pymunk.version}, matplotlib "
-          f"{matplotlib.__version__}\nenv steps/s, {cfg.scene}, random actions: " + ", ".join(
-              f"{benchmark_env(cfg.scene, n):,.0f} at {n} envs" for n in (1, 16, 64)))
+    say(f"machine: {os.cpu_count()} cores; torch {torch.__version__} on {cfg.torch_threads} "
+        f"thread(s), numpy {np.__version__}, pymunk {pymunk.version}, matplotlib "
+        f"{matplotlib.__version__}\nenv steps/s, {cfg.scene}, random actions: " + ", ".join(
+              f"{benchmark_env(cfg.scene, n, period=cfg.decision_period):,.0f} at {n} envs"
+              for n in (1, 16, 64)))
     cfg = dataclasses.replace(cfg, total_timesteps=train_steps)
     iterations = math.ceil((train_steps - cfg.warmup_steps) / (cfg.num_envs * cfg.num_steps))
-    print(f"\none iteration ({cfg.num_envs} envs x {cfg.num_steps} decisions), the mean of "
-          f"{iterations} in a {train_steps:,}-step run on {cfg.scene}:\n  {'phase':30s}"
-          f"{'rnd_ppo':>18s}{'ppo':>18s}")
-    results = [timed_run(for_algo(cfg, algo))[1] for algo in ("rnd_ppo", "ppo")]
+    say(f"\none iteration ({cfg.num_envs} envs x {cfg.num_steps} decisions), the mean of "
+        f"{iterations} in a {train_steps:,}-step run on {cfg.scene}:\n  {'phase':30s}" +
+        "".join(f"{algo:>18s}" for algo in ALGOS))
+    results = [timed_run(for_algo(cfg, algo))[1] for algo in ALGOS]
     phases = list(PHASES) + [OTHER]
     for phase in phases + ["start-up"]:
         cells = []
@@ -2588,15 +2601,15 @@ def benchmark(cfg, train_steps=51_200):
             share = "" if phase == "start-up" else f"{seconds[phase] / total:5.0%}"
             ms = seconds[phase] * 1e3 / (1 if phase == "start-up" else iterations)
             cells.append(f"{ms:8.1f} ms {share:>5s}")
-        print(f"  {phase + (' (once)' if phase == 'start-up' else ''):30s}" +
-              "".join(f"{c:>18s}" for c in cells))
+        say(f"  {phase + (' (once)' if phase == 'start-up' else ''):30s}" +
+            "".join(f"{c:>18s}" for c in cells))
     steps = cfg.num_envs * cfg.num_steps
-    print(f"\ntraining steps/s, nothing timed inside, {steps} decisions per iteration:")
+    say(f"\ntraining steps/s, nothing timed inside, {steps} decisions per iteration:")
     for n in (n for n in (16, 32, 64) if steps % n == 0):
         row = [timed_run(dataclasses.replace(for_algo(cfg, algo), num_envs=n, num_steps=steps // n),
-                         timed=False)[0] for algo in ("rnd_ppo", "ppo")]
-        print(f"  {n:3d} envs x {steps // n:3d} decisions: rnd_ppo {row[0]:8,.0f}, "
-              f"ppo {row[1]:8,.0f}")
+                         timed=False)[0] for algo in ALGOS]
+        say(f"  {n:3d} envs x {steps // n:3d} decisions: " + ", ".join(
+            f"{algo} {sps:8,.0f}" for algo, sps in zip(ALGOS, row)))
 
 
 # =============================================================================================
@@ -2702,12 +2715,12 @@ def explain(cfg):
     total = validate(cfg).total_timesteps
     cfg = validate(dataclasses.replace(cfg, total_timesteps=math.ceil(
         cfg.warmup_steps / cfg.num_envs) * cfg.num_envs + cfg.num_envs * cfg.num_steps))
-    print(f"Algorithm 1, one iteration: {cfg.scene}, {cfg.algo}, seed {cfg.seed}, "
-          f"T = {cfg.num_steps} decisions x N = {cfg.num_envs} envs")
+    say(f"Algorithm 1, one iteration: {cfg.scene}, {cfg.algo}, seed {cfg.seed}, "
+        f"T = {cfg.num_steps} decisions x N = {cfg.num_envs} envs")
     for head, words, text in explain_lines(next(train(cfg)), cfg, total):
-        print(f"\n{head}: {words}")
+        say(f"\n{head}: {words}")
         for line in text:
-            print("  " + line)
+            say("  " + line)
 
 
 # =============================================================================================
@@ -2808,7 +2821,7 @@ def study(given, seeds, jobs):
     write_atomic(os.path.join("figures", f"results{tag}.md"), lambda f: f.write(table.encode()))
     if not tag:
         write_readme_results(table)   # the README shows the study of its own settings only
-    print(table)
+    say(table)
 
 
 def main(argv=None):
@@ -2823,7 +2836,7 @@ def main(argv=None):
     try:
         if args.plot_scenes:
             for path in plot_scenes():
-                print("wrote", path)
+                say("wrote", path)
         elif args.benchmark:
             benchmark(Config(**given))
         elif args.explain:
@@ -2842,18 +2855,18 @@ def main(argv=None):
             if args.gif:
                 gif = os.path.join(folder, "episode.gif")
                 frames, reached = animate(args.eval, gif, episodes)
-                print(f"{args.eval}, the deterministic policy (the mean action): reached the "
-                      f"target in {sum(reached)} of {episodes} episodes; wrote {gif} ({frames} "
-                      "frames)")
+                say(f"{args.eval}, the deterministic policy (the mean action): reached the "
+                    f"target in {sum(reached)} of {episodes} episodes; wrote {gif} ({frames} "
+                    "frames)")
                 return 0
             render = os.path.join(folder, "trajectories.png") if args.render else None
             result = evaluate(args.eval, episodes, render)
-            print(f"{args.eval}, the deterministic policy (the mean action): success rate "
-                  f"{result['success_rate']:.0%} over {episodes} episodes, " + (
+            say(f"{args.eval}, the deterministic policy (the mean action): success rate "
+                f"{result['success_rate']:.0%} over {episodes} episodes, " + (
                       f"mean steps to the target {result['mean_steps']:.1f}"
                       if result["success"].any() else "none reached the target"))
             if render:
-                print("wrote", render)
+                say("wrote", render)
         else:
             if args.resume:   # the saved settings, but for how long and where to run
                 fixed = set(given) - {"total_timesteps", "device", "torch_threads"}
@@ -2871,16 +2884,16 @@ def main(argv=None):
             outcome = (f"first reached {SOLVED_RETURN} at step {solved[0]:,.0f} "
                        f"({solved[1]:.1f} s)" if solved else f"did not reach {SOLVED_RETURN} in "
                        f"{rows[-1]['global_step'] if rows else 0:,.0f} steps")
-            print(f"{cfg.scene}, {cfg.algo}, seed {cfg.seed}: the return over the last "
-                  f"{EPISODE_WINDOW} episodes {outcome}")
-            print(f"run saved in {out}/ (metrics.csv, model.pt, curves.png, config.json)")
+            say(f"{cfg.scene}, {cfg.algo}, seed {cfg.seed}: the return over the last "
+                f"{EPISODE_WINDOW} episodes {outcome}")
+            say(f"run saved in {out}/ (metrics.csv, model.pt, curves.png, config.json)")
     except ValueError as e:   # a bad flag or setting: the usage form
         parser.error(str(e))
     except (RunError, FloatingPointError, OSError) as e:   # a fault at run time: one line
-        print(f"error: {e}", file=sys.stderr)
+        say(f"error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as e:   # 128 + the signal, as a shell reports it: SIGINT 130
-        print(f"interrupted: {e}" if str(e) else "interrupted", file=sys.stderr)
+        say(f"interrupted: {e}" if str(e) else "interrupted", file=sys.stderr)
         return 128 + getattr(e, "signum", signal.SIGINT)
     return 0
 

@@ -2463,7 +2463,7 @@ def test_a_full_disk_mid_row_names_metrics_csv_first_and_leaves_no_half_row(tmp_
 
     def full_at_the_second_row(path, mode="r", *args, **kw):
         f = real_open(path, mode, *args, **kw)
-        if str(path).endswith("metrics.csv") and mode == "a":
+        if str(path).endswith("metrics.csv") and mode.startswith("a"):
             calls.append(1)
             if len(calls) == 2:
                 return HalfWrite(f)
