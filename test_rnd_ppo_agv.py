@@ -2505,3 +2505,14 @@ def test_the_file_imports_and_runs_where_there_is_no_fcntl_and_no_sighup(tmp_pat
         assert done.returncode == 0, done.stderr
     assert "no file lock on this platform" in done.stderr
     assert rows_of(tmp_path / "r" / "metrics.csv")[-1]["global_step"] == 320
+
+
+def test_a_study_run_resumed_by_hand_stays_the_study_s(tmp_path, monkeypatch):
+    # --resume writes the run's real, absolute directory into config.json (and may change the
+    # device and threads): the study still counts the run as its own
+    cfg, runs = study_folders(tmp_path, monkeypatch)
+    path = runs["ppo"] / "config.json"
+    config = json.loads(path.read_text())
+    path.write_text(json.dumps({**config, "out": str(tmp_path / runs["ppo"]), "torch_threads": 2}))
+    study_cfg = dataclasses.replace(agv.for_algo(cfg, "ppo"), seed=1, out=str(runs["ppo"]))
+    assert agv.run_status(study_cfg) == "done"
