@@ -62,10 +62,6 @@ from torch import nn
 # Config
 # =============================================================================================
 
-def _setting(default, help, group="Algorithm 1's hyper-parameters"):
-    return dataclasses.field(default=default, metadata={"help": help, "group": group})
-
-
 COMMON = "common settings"
 HYPER = "Algorithm 1's hyper-parameters (the paper gives no values)"
 DIFFER = "where we differ from Algorithm 1 (README: What differs from the paper)"
