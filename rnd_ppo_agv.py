@@ -2889,6 +2889,8 @@ def main(argv=None):
         say(f"error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as e:   # 128 + the signal, as a shell reports it: SIGINT 130
+        for s in STOP_SIGNALS:   # all is saved: a further signal must not cut the exit short
+            signal.signal(s, signal.SIG_IGN)
         say(f"interrupted: {e}" if str(e) else "interrupted", file=sys.stderr)
         return 128 + getattr(e, "signum", signal.SIGINT)
     return 0
