@@ -368,7 +368,7 @@ class AGVArena:
                              f"{decision_period!r}")
         self.target_obs, self.decision_period = target_obs, int(decision_period)
         self.scene = check_scene(get_scene(scene))   # check_scene, the flood fill: after train()
-        warn_if_unreachable(self.scene)
+        warn_if_unreachable(self.scene, self.decision_period)
         self.num_envs = n = int(num_envs)
         self.shelves = np.array(self.scene.shelves, dtype=np.float64).reshape(-1, 4)
         self.spots = np.array(self.scene.targets, dtype=np.float64)
@@ -1164,24 +1164,69 @@ MAX_EPISODE = 100_000   # decisions: the paper's longest MaxStep is 4,000
 
 
 @functools.cache   # once per layout: an arena is built many times
-def warn_if_unreachable(scene):
-    """A warning for every target the AGV cannot touch from the start (cells of side / 200)."""
-    for target in scene.targets:
-        if not can_touch(scene, target, res=max(0.1, scene.side / 200)):
+def warn_if_unreachable(scene, period=DECISION_PERIOD):
+    """A warning for every target the AGV cannot touch from the start (cells of side / 200),
+    and one if 4.8 is out of reach at this decision period: the routes are too long for it."""
+    routes = route_decisions(scene, period)
+    for target, route in zip(scene.targets, routes):
+        if route == math.inf:
             warnings.warn(f"scene {scene.name!r}: the AGV cannot reach target {target} from "
                           "the start: the shelves leave no way wide enough", stacklevel=3)
+    if math.inf > np.mean(routes) > solved_limit(scene):
+        warnings.warn(f"scene {scene.name!r}: at {period} physics steps per decision its routes "
+                      f"take at least {np.mean(routes):.0f} decisions on average, more than the "
+                      f"{solved_limit(scene)} that a return of {SOLVED_RETURN} allows: 4.8 is "
+                      "out of reach", stacklevel=3)
+
+
+def solved_limit(scene):   # the longest episode whose return, 5 - (length - 1) / MaxStep, is 4.8
+    return math.floor((R_GOAL - SOLVED_RETURN) * scene.max_steps + 1 + 1e-9)
+
+
+def route_decisions(scene, period=DECISION_PERIOD):
+    """For each target, the fewest decisions from the start to touching it, at top speed on
+    both axes (acceleration ignored: a little fewer than any policy needs); inf: no way."""
+    if repr(scene) not in ROUTE_METRES:   # every arena of a layout would flood the same grid
+        res = max(0.1, scene.side / 200)
+        moves, (x, z) = reachable_cells(scene, res)
+        near = [(moves >= 0) & (np.hypot(x - tx, z - tz) <= AGV_RADIUS + TARGET_RADIUS)
+                for tx, tz in scene.targets]
+        ROUTE_METRES[repr(scene)] = [moves[n].min() * res if n.any() else math.inf
+                                     for n in near]
+    return [m if m == math.inf else math.ceil(m / (TOP_SPEED * period * PHYSICS_DT) - 1e-9)
+            for m in ROUTE_METRES[repr(scene)]]
+
+
+def route_table(period=DECISION_PERIOD):
+    """The README's table of each scene's shortest routes beside what a return of 4.8 allows."""
+    lines = [f"| scene | MaxStep | {SOLVED_RETURN} allows episodes of at most | shortest route "
+             f"per target, at {period} physics steps per decision | {SOLVED_RETURN} |",
+             "| --- " * 5 + "|"]
+    for scene in SCENES.values():
+        routes = route_decisions(scene, period)
+        lines.append(f"| {scene.name} | {scene.max_steps} | {solved_limit(scene)} decisions | "
+                     f"{', '.join(map(str, routes))} decisions | " + (
+                         "in reach" if np.mean(routes) <= solved_limit(scene) else "out of reach")
+                     + " |")
+    return "\n".join(lines)
+
+
+ROUTE_METRES = {}   # repr(scene) -> the length of each target's shortest way, max(|dx|, |dz|)
 
 
 def can_touch(scene, target, res=0.1):   # can the AGV get to touch `target` from the start?
-    reach, (x, z) = reachable_cells(scene, res)
-    return bool((reach & (np.hypot(x - target[0], z - target[1])
-                          <= AGV_RADIUS + TARGET_RADIUS)).any())
+    moves, (x, z) = reachable_cells(scene, res)
+    return bool(((moves >= 0) & (np.hypot(x - target[0], z - target[1])
+                                 <= AGV_RADIUS + TARGET_RADIUS)).any())
 
 
 def reachable_cells(scene, res=0.1):
-    """Where the AGV's centre can get to from the start: a flood fill over a grid of cells of
-    side `res` whose centres keep the AGV (and its contact skin) clear of every box.
-    Returns (reach, centres): a boolean grid, and the cell centres as (2, n, n) x and z."""
+    """Where the AGV's centre can get to from the start, and in how few moves: a wave over a
+    grid of cells of side `res` whose centres keep the AGV (and its contact skin) clear of
+    every box. A move goes to any of the 8 neighbours, as a decision at full force on both
+    axes goes as far along x as along z; a diagonal move only past two free cells, so no
+    corner is cut. Returns (moves, centres): the fewest moves to each cell from the start's
+    (-1: out of reach), and the cell centres as (2, n, n) x and z."""
     h = scene.side / 2
     c = np.arange(-h + res / 2, h, res)
     x, z = np.meshgrid(c, c, indexing="ij")
@@ -1190,18 +1235,25 @@ def reachable_cells(scene, res=0.1):
         dx = np.maximum(np.maximum(x0 - x, 0), x - x1)
         dz = np.maximum(np.maximum(z0 - z, 0), z - z1)
         free &= np.hypot(dx, dz) > AGV_RADIUS + CONTACT_SKIN
+    n = len(c)
+
+    def shifted(padded, di, dj):   # out[i, j] = a[i - di, j - dj] of a = padded[1:-1, 1:-1]
+        return padded[1 - di:1 - di + n, 1 - dj:1 - dj + n]
+    pad = np.pad(free, 1)   # False beyond the grid
+    steps = [(di, dj, shifted(pad, di, 0) & shifted(pad, 0, dj) & free)
+             for di in (-1, 0, 1) for dj in (-1, 0, 1) if di or dj]
+    moves = np.full(x.shape, -1)
     reach = np.zeros_like(free)
-    reach[tuple(np.minimum(((np.array(scene.start) + h) / res).astype(int), len(c) - 1))] = True
-    while True:   # grow by one cell in the four directions, until nothing new is reached
-        grown = reach.copy()
-        grown[1:] |= reach[:-1]
-        grown[:-1] |= reach[1:]
-        grown[:, 1:] |= reach[:, :-1]
-        grown[:, :-1] |= reach[:, 1:]
-        grown &= free
+    reach[tuple(np.minimum(((np.array(scene.start) + h) / res).astype(int), n - 1))] = True
+    for k in range(n * n):   # grow by one move, until nothing new is reached
+        moves[reach & (moves < 0)] = k
+        grown, pad = reach.copy(), np.pad(reach, 1)
+        for di, dj, allowed in steps:
+            grown |= shifted(pad, di, dj) & allowed
         if (grown == reach).all():
-            return reach, np.stack([x, z])
+            break
         reach = grown
+    return moves, np.stack([x, z])
 
 
 def box_distance(point, box):   # from a point (x, z) to an axis-aligned box (0 inside it)
@@ -2438,7 +2490,9 @@ def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
             table.append(dict(scene=scene, algo=algo, solved=[solved_at(m) for m in ms],
                               seeds=seeds, budget=cfg.total_timesteps, random=random_success(
                                   scene, decision_period=cfg.decision_period),
-                              paper=PAPER_STEPS.get(scene, {}).get(algo),
+                              paper=PAPER_STEPS.get(scene, {}).get(algo), reach=np.mean(
+                                  route_decisions(get_scene(scene), cfg.decision_period))
+                              <= solved_limit(get_scene(scene)),
                               final_return=mean_of([m[-1]["return_mean"] for m in ms]),
                               final_len=mean_of([m[-1]["ep_len_mean"] for m in ms]),
                               fell=sum(bool(solved_at(m)) and m[-1]["return_mean"] < FELL_BELOW
@@ -2493,8 +2547,10 @@ def results_markdown(table):
         final = ["-" if math.isnan(r[k]) else f"{r[k]:.{d}f}" for k, d in (("final_return", 2),
                                                                            ("final_len", 0))]
         algo = r["algo"] + (" (beyond the paper)" if "beyond" in ALGO_LABELS[r["algo"]] else "")
-        lines.append(f"| {r['scene']} | {algo} | {len(got)}/{r['seeds']} ({low:.0%}-"
-                     f"{high:.0%}) | {steps} | {paper} | {r['fell']} | {final[0]} | {final[1]} | "
+        count = f"{len(got)}/{r['seeds']} ({low:.0%}-{high:.0%})" if r.get("reach", True) else \
+            f"out of reach at this period: {len(got)}/{r['seeds']}"   # not a learning failure
+        lines.append(f"| {r['scene']} | {algo} | {count} | {steps} | {paper} | {r['fell']} | "
+                     f"{final[0]} | {final[1]} | "
                      f"{r['success']:.0%} | {r['random']:.0%} |")
     return "\n".join(lines) + "\n"
 
@@ -2833,6 +2889,7 @@ def main(argv=None):
         if args.plot_scenes:
             for path in plot_scenes():
                 say("wrote", path)
+            say(route_table(given.get("decision_period", DECISION_PERIOD)))
         elif args.benchmark:
             benchmark(Config(**given))
         elif args.explain:

@@ -116,7 +116,8 @@ def test_the_maze_is_a_long_way_round_that_a_random_policy_never_finishes():
     # is over twice the straight distance: grow the reachable set from the start, one cell
     # per step, until it touches the target.
     res = 0.1
-    reachable, (x, z) = agv.reachable_cells(scene, res)
+    moves, (x, z) = agv.reachable_cells(scene, res)
+    reachable = moves >= 0
     touch = np.hypot(x - scene.targets[0][0], z - scene.targets[0][1]) <= 1.0
     reach = np.zeros_like(reachable)
     reach[tuple(((np.array(scene.start) + scene.side / 2) / res).astype(int))] = True
@@ -131,6 +132,46 @@ def test_the_maze_is_a_long_way_round_that_a_random_policy_never_finishes():
     assert cells * res > 2 * math.dist(scene.start, scene.targets[0])
     # and the reward is as sparse as can be: 100 episodes of the untrained policy's noise
     assert agv.random_success(scene, episodes=100) == 0.0
+
+
+def test_the_shortest_route_counts_decisions_at_top_speed_on_both_axes():
+    # In an open arena a decision at full force moves the AGV TOP_SPEED x period x PHYSICS_DT
+    # along x and z at once: the route is the larger of |dx| and |dz|, less the touch distance.
+    scene = open_scene(start=(-5.0, -8.0), targets=((5.0, -1.5), (-5.0, 2.0)))
+    touch = agv.AGV_RADIUS + agv.TARGET_RADIUS
+    for period in (1, 2, 5):
+        step = agv.TOP_SPEED * period * agv.PHYSICS_DT
+        want = [(max(abs(5.0 + 5.0), abs(-1.5 + 8.0)) - touch) / step, (10.0 - touch) / step]
+        got = agv.route_decisions(scene, period)
+        assert all(w <= g <= w + 0.15 / step + 1 for w, g in zip(want, got)), (period, got, want)
+    # a shelf in the way makes it longer; a wall of them, out of reach
+    way = dict(start=(-5.0, -8.0), targets=((-5.0, 2.0),))
+    around = open_scene(**way, shelves=((-9.0, -3.0, 2.0, -2.0),))
+    assert agv.route_decisions(around)[0] > agv.route_decisions(scene)[1] + 5
+    cut = open_scene(**way, shelves=((-10.0, -3.0, 10.0, -2.0),))
+    assert agv.route_decisions(cut) == [math.inf]
+
+
+def test_each_scene_is_solvable_at_the_default_period_and_one_whose_route_is_too_long_says_so():
+    # 4.8 needs episodes of at most 0.2 x MaxStep + 1 decisions (5 - (length - 1) / MaxStep)
+    for scene in agv.SCENES.values():
+        limit = agv.solved_limit(scene)
+        assert 5 - (limit - 1) / scene.max_steps >= agv.SOLVED_RETURN > 5 - limit / scene.max_steps
+        assert np.mean(agv.route_decisions(scene)) <= limit, scene.name
+    # the maze with a MaxStep of 500: its route (over 110 decisions) is longer than 101
+    short = dataclasses.replace(agv.SCENES["warehouse_maze"], name="short_maze", max_steps=500)
+    with pytest.warns(UserWarning, match="4.8 is out of reach"):
+        agv.AGVArena(short)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        agv.AGVArena(agv.SCENES["warehouse_maze"])   # at period 5 it is in reach: no warning
+    # the study names such a scene, never counting it as a learning failure
+    row = dict(scene="short_maze", algo="rnd_ppo", seeds=5, budget=1e6, paper=None, fell=0,
+               final_return=-1.0, final_len=500, success=0.0, random=0.0, solved=[None] * 5,
+               reach=False)
+    assert "| out of reach at this period: 0/5 |" in agv.results_markdown([row])
+    # and the README's arena table is the code's, at the default period
+    assert agv.route_table() in open(README).read()
 
 
 def test_an_unreachable_target_is_found_and_warned_about():
