@@ -91,9 +91,10 @@ class Config:
     scene: str = _setting("simple_static", "warehouse layout, a name in SCENES (start, targets, "
                           "MaxStep, reward and sensors: the paper's; shelves: ours)", COMMON)
     algo: str = _setting("rnd_ppo", "rnd_ppo: the paper's RND-PPO; ppo: the baseline, the same "
-                         "loop without r_i (beta 0, f_hat untrained) with one value head, its "
-                         "own gamma 0.99 and no std cap; rnd_ppo_count: RND-PPO with r_i "
-                         "divided by an episodic count (beyond the paper)", COMMON)
+                         "loop without r_i (beta 0, f_hat untrained) with one value head (it "
+                         "has one reward), and gamma 0.99 and no std cap (its own best, rounds 8 "
+                         "and 2); rnd_ppo_count: RND-PPO with r_i divided by an episodic count "
+                         "(beyond the paper)", COMMON)
     seed: int = _setting(1, "seeds torch, numpy and the arena", COMMON)
     total_timesteps: int = _setting(300_000, "training length in decisions, summed over envs "
                                     "(the paper's budget: 1M)", COMMON)
@@ -794,7 +795,8 @@ def total_loss(agent, mb, cfg):
 #   the input   a running normaliser warmed up by 2,048 random decisions, clipped to [-5, 5]
 #               (the RND paper; --warmup-steps 0, the clip has no flag)
 #   the arena   5 physics steps per decision (ML-Agents' DecisionRequester; the paper gives
-#               none: --decision-period); MaxStep counts decisions (README: the arena)
+#               none: --decision-period), chosen as at 2 and 1 the PPO baseline fails
+#               simple_static, which the paper's PPO solves; MaxStep counts decisions
 # rnd_ppo_count also divides r_i by the root of this episode's visits to the AGV's cell
 # (EpisodicCount, NGU's count form; README: How a run fails).
 
