@@ -2948,9 +2948,11 @@ def main(argv=None):
         say(f"error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as e:   # 128 + the signal, as a shell reports it: SIGINT 130
-        for s in STOP_SIGNALS:   # all is saved: a further signal must not cut the exit short
-            signal.signal(s, signal.SIG_IGN)
+        # All is saved: a further signal while this is said must not kill the exit (-2, not 130)
+        previous = {s: signal.signal(s, signal.SIG_IGN) for s in STOP_SIGNALS}
         say(f"interrupted: {e}" if str(e) else "interrupted", file=sys.stderr)
+        for s, handler in previous.items():
+            signal.signal(s, handler)
         return 128 + getattr(e, "signum", signal.SIGINT)
     return 0
 

@@ -1997,6 +1997,17 @@ QUICK_COMMANDS = [
 ]
 
 
+def test_the_readme_is_a_class_read_with_the_research_record_one_link_away():
+    text = open(README).read()
+    assert len(text.split()) <= 4000 and len(text.splitlines()) <= 450   # twenty minutes
+    record = os.path.join(os.path.dirname(README), "figures", "research.md")
+    assert "figures/research.md" in text and os.path.exists(record)
+    # history lives in git and the research record: no commit hash in the README
+    assert not [w for w in text.split() if len(w.strip("`(),.;:")) in (7, 40)
+                and all(c in "0123456789abcdef" for c in w.strip("`(),.;:"))
+                and any(c.isdigit() for c in w) and any(c.isalpha() for c in w)]
+
+
 @slow
 def test_readme_quick_commands_run_as_written(tmp_path, monkeypatch, capsys):
     text = open(README).read()
@@ -2102,8 +2113,10 @@ def test_a_second_ctrl_c_during_the_last_save_waits_for_it(tmp_path, monkeypatch
             os.kill(os.getpid(), signal.SIGINT)
             yield record
     monkeypatch.setattr(agv, "train", ctrl_c_after_one_iteration)
+    handlers = {s: signal.getsignal(s) for s in agv.STOP_SIGNALS}
     assert agv.main(["--out", str(tmp_path), "--quiet", "--total-timesteps", "100000",
                      *[f"--{k.replace('_', '-')}={v}" for k, v in TINY.items()]]) == 130
+    assert {s: signal.getsignal(s) for s in agv.STOP_SIGNALS} == handlers   # as main() found them
     assert "continue with" in capsys.readouterr().err
     ckpt = torch.load(tmp_path / "model.pt", weights_only=True)
     assert ckpt["global_step"] == 64 + 128 and (tmp_path / "curves.png").exists()
