@@ -130,8 +130,7 @@ class Config:
                                "ML-Agents' default: 5e-3)")
     vf_coef: float = _setting(0.5, "weight of the critic's squared error on line 19 (not in "
                               "the paper)")
-    max_grad_norm: float = _setting(0.5, "gradient norm clip of each PPO step (not in the "
-                                    "paper)")
+    max_grad_norm: float = _setting(0.5, "gradient norm clip of each PPO step (not in the paper)")
     hidden: int = _setting(128, "units per hidden layer of policy and critic (not in the "
                            "paper; ML-Agents' default: 128)")
     layers: int = _setting(2, "hidden layers of policy and critic (not in the paper; "
@@ -236,7 +235,6 @@ class Scene:
     shelves: tuple
     max_steps: int
     ray_length: float
-
 
     @property
     def boxes(self):
@@ -380,9 +378,8 @@ class AGVArena:
         self.bodies, self.target_bodies = [], []
         for i, (ox, oz) in enumerate(self.origins):
             for x0, z0, x1, z1 in self.scene.boxes:
-                box = pymunk.Poly(self.space.static_body, [(ox + x0, oz + z0), (ox + x1, oz + z0),
-                                                           (ox + x1, oz + z1), (ox + x0, oz + z1)],
-                                   radius=CONTACT_SKIN)
+                box = pymunk.Poly.create_box_bb(self.space.static_body, pymunk.BB(
+                    ox + x0, oz + z0, ox + x1, oz + z1), radius=CONTACT_SKIN)
                 self._add_shape(box, WALL, i)
             body = pymunk.Body(AGV_MASS, math.inf)  # infinite moment: the AGV does not rotate
             self.space.add(body)
@@ -1372,11 +1369,10 @@ class RunFiles:
         try:
             lock_exclusively(self.lock)
         except OSError:
-            try:
+            other = "?"
+            with contextlib.suppress(OSError):   # Windows: the locked byte cannot be read
                 self.lock.seek(0)
                 other = self.lock.read().strip() or "?"
-            except OSError:   # Windows: the locked byte cannot be read
-                other = "?"
             self.lock = self.lock.close()
             raise RunError(f"{self.out} is being written by another process (pid {other}); "
                            "wait for it to end, or stop it") from None
@@ -1687,8 +1683,7 @@ def load_part(part, ckpt, name, path):
     try:
         load_state(part, ckpt[name])
     except (RuntimeError, KeyError, TypeError, ValueError, AttributeError) as e:
-        raise RunError(f"{path}: its {name} does not fit its settings ({first_line(e)})") \
-            from None
+        raise RunError(f"{path}: its {name} does not fit its settings ({first_line(e)})") from None
 
 
 def first_line(error):   # the gist of an error message: its first sentence
@@ -1889,8 +1884,7 @@ def novelty(model_path, grid=40, target=None):
     with torch.inference_mode():
         r_i = rnd.r_i(torch.as_tensor(obs_norm.normalise(arena._observe(np.arange(len(points)))))
                       ).numpy()
-    inside = np.array([any(box_distance(p, s) < AGV_RADIUS for s in scene.shelves)
-                       for p in points])
+    inside = np.array([any(box_distance(p, s) < AGV_RADIUS for s in scene.shelves) for p in points])
     return xs, zs, np.where(inside, np.nan, r_i).reshape(grid, grid), scene
 
 
@@ -2049,10 +2043,9 @@ def animate(model_path, path, episodes=1, seed=0, seconds=10.0, fps=12):
     caption = fig.text(0.5, 0.985, "", ha="center", va="top", fontsize=12, family="monospace")
     banner = ax.text(0.5, 0.5, "", transform=ax.transAxes, ha="center", va="center", zorder=9,
                      fontsize=16, bbox=dict(fc="white", ec="0.3", alpha=0.9))
-    for colour, label, style in (("0.35", "ray hits a wall", "-"), ("red", "ray hits the target",
-                                 "-"), ("0.8", "ray hits nothing", "-"),
-                                 ("0.35", "forward sensor", "--")):
-        ax.plot([], [], color=colour, ls=style, label=label)
+    for colour, label in (("0.35", "ray hits a wall"), ("red", "ray hits the target"),
+                          ("0.8", "ray hits nothing"), ("0.35", "forward sensor")):
+        ax.plot([], [], color=colour, ls="--" if label == "forward sensor" else "-", label=label)
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.09), ncol=3, fontsize=10)
     r_i_all = [f["r_i"] for ep in recorded for f in ep if f["r_i"] is not None]
     if r_i_all:   # r_i now, on a log scale from a tenth of its smallest to its largest
@@ -2131,8 +2124,7 @@ def plot_novelty_maps(out, path):
             for t in scene.targets]
     values = np.concatenate([m[2][np.isfinite(m[2])] for row in maps for m in row])
     norm = LogNorm(vmin=max(values.min(), 1e-3), vmax=values.max())
-    fig, axes = pyplot().subplots(len(maps), 4, figsize=(15, 3.7 * len(maps) + 0.5),
-                                  squeeze=False)
+    fig, axes = pyplot().subplots(len(maps), 4, figsize=(15, 3.7 * len(maps) + 0.5), squeeze=False)
     for row, target, panels in zip(axes, scene.targets, maps):
         for ax, pct, (xs, zs, r_i, _) in zip(row, SNAPSHOTS + (100,), panels):
             im = ax.imshow(r_i, origin="lower", extent=(xs[0], xs[-1], zs[0], zs[-1]),
@@ -2255,8 +2247,7 @@ def run_status(cfg):
     if problem:
         return f"its model.pt {problem}"
     step = ckpt["global_step"]
-    return "done" if step >= cfg.total_timesteps and rows[-1]["global_step"] == step \
-        else "partial"
+    return "done" if step >= cfg.total_timesteps and rows[-1]["global_step"] == step else "partial"
 
 
 def evaluation(out, episodes=100):
@@ -2264,10 +2255,9 @@ def evaluation(out, episodes=100):
     model.pt with the step of the model it rates (evaluated again when model.pt moves on)."""
     path, model = os.path.join(out, "eval.json"), snapshot_path(out, 100)
     step = load_checkpoint(model)["global_step"]
-    try:
+    saved = {}
+    with contextlib.suppress(OSError, RunError):   # none yet, or damaged: it is only a cache
         saved = read_json(path)
-    except (OSError, RunError):   # none yet, or damaged: it is only a cache
-        saved = {}
     if saved.get("global_step") != step or saved.get("episodes") != episodes:
         saved = dict(success_rate=evaluate(model, episodes)["success_rate"], global_step=step,
                      episodes=episodes)
@@ -2353,8 +2343,7 @@ def run_all(cfgs, jobs):
                     status = "killed"
                 except Exception as e:   # a run's own fault: named, the others go on
                     status = "failed"
-                    say(f"{cfg.scene} {cfg.algo} seed {cfg.seed}: {first_line(e)}",
-                        file=sys.stderr)
+                    say(f"{cfg.scene} {cfg.algo} seed {cfg.seed}: {first_line(e)}", file=sys.stderr)
                 if status != "done":
                     unfinished.append(run_dir(cfg))
                     if status == "interrupted" and not stop.is_set():   # a worker was
@@ -2659,8 +2648,8 @@ def explain_lines(record, cfg, total):
         if cfg.episodic_cell:
             text += [f"(the count, beyond the paper) r_i divided by the root of this "
                      f"episode's visits to the AGV's {cfg.episodic_cell:g} m cell:",
-                     "  1 / sqrt(visits) "
-                     f"{stats(record['episodic_factor'])}", f"  r_i then {stats(record['r_i'])}"]
+                     f"  1 / sqrt(visits) {stats(record['episodic_factor'])}",
+                     f"  r_i then {stats(record['r_i'])}"]
     else:
         text = ["PPO: no intrinsic reward, the predictor is not trained (r_i = 0)"]
     yield "Lines 7-12", "for N_pre steps: r_i = ||f_hat(s_t+1) - f(s_t+1)||^2 (Eq. 3), and " \
@@ -2771,8 +2760,8 @@ def build_parser():
                          "(its settings; --total-timesteps may extend it)")
     actions.add_argument("--eval", metavar="MODEL_PT", help="evaluate this model.pt's "
                          "deterministic policy (the mean action)")
-    actions.add_argument("--compare", action="store_true", help="the study: the three --algo arms on "
-                         f"seeds 1..--seeds of --scene (or all), {STUDY_STEPS:,} steps each")
+    actions.add_argument("--compare", action="store_true", help="the study: the three --algo arms "
+                         f"on seeds 1..--seeds of --scene (or all), {STUDY_STEPS:,} steps each")
     actions.add_argument("--explain", action="store_true", help="print what each line of "
                          "Algorithm 1 produces in one iteration (writes nothing)")
     actions.add_argument("--benchmark", action="store_true",
@@ -2805,10 +2794,8 @@ def study(given, seeds, jobs):
     if "out" in given:
         raise ValueError("--compare writes runs/<scene>__<algo>__s<seed>/; drop --out")
     if not (1 <= seeds <= 1000 and 1 <= jobs <= 64):
-        raise ValueError(f"--seeds must lie in 1..1000 and --jobs in 1..64, got {seeds} and "
-                         f"{jobs}")
-    scenes = list(SCENES) if given.get("scene") == "all" else \
-        [given.get("scene", Config.scene)]
+        raise ValueError(f"--seeds must lie in 1..1000 and --jobs in 1..64, got {seeds} and {jobs}")
+    scenes = list(SCENES) if given.get("scene") == "all" else [given.get("scene", Config.scene)]
     cfg = Config(**{**given, "total_timesteps": given.get("total_timesteps", STUDY_STEPS)})
     for scene, algo in ((s, a) for s in scenes for a in ALGOS):
         validate(dataclasses.replace(for_algo(cfg, algo), scene=scene))
