@@ -17,8 +17,7 @@ What follows train() serves other purposes, each part pointed to where it is use
   Run files       run(): config.json, metrics.csv, model.pt, resume, signals, the progress line
   Evaluation and figures, the study (--compare), --benchmark, --explain, the command line
 
-Run:  python rnd_ppo_agv.py --scene simple_static      (trains RND-PPO; --algo ppo: baseline)
-"""
+Run:  python rnd_ppo_agv.py --scene simple_static      (trains RND-PPO; --algo ppo: baseline)"""
 from __future__ import annotations
 
 import argparse
@@ -66,14 +65,12 @@ COMMON = "common settings"
 HYPER = "Algorithm 1's hyper-parameters (the paper gives no values)"
 DIFFER = "where we differ from Algorithm 1 (README: What differs from the paper)"
 RESEARCH = "research switches (beyond the paper)"
-# The arms: the PPO baseline, the paper's RND-PPO, and RND-PPO with an episodic count on r_i,
-# an idea from another paper (NGU) that goes beyond this one: an arm of its own.
+# The arms: the PPO baseline, the paper's RND-PPO, and RND-PPO with NGU's episodic count on r_i
 ALGOS = ("ppo", "rnd_ppo", "rnd_ppo_count")
 RND_ALGOS = ("rnd_ppo", "rnd_ppo_count")   # the arms with a curiosity (beta, f_hat, r_i)
 ALGO_LABELS = {"ppo": "PPO", "rnd_ppo": "RND-PPO",
                "rnd_ppo_count": "RND-PPO + episodic count (beyond the paper)"}
-# The settings an arm has of its own (README: how the defaults were chosen). Config fills them
-# in from here when they are not given.
+# Each arm's own settings (README: how the defaults were chosen), filled in by Config if not given
 ALGO_DEFAULTS = {"gamma": {"ppo": 0.99, "rnd_ppo": 0.999, "rnd_ppo_count": 0.999},
                  "std_max": {"ppo": 0.0, "rnd_ppo": 1.0, "rnd_ppo_count": 1.0},
                  "episodic_cell": {"ppo": 0.0, "rnd_ppo": 0.0, "rnd_ppo_count": 2.0}}
@@ -226,8 +223,7 @@ class Scene:
     max_steps  -- MaxStep: decisions before an episode is truncated; also sets Eq. (2)'s
                   per-step penalty -1/MaxStep
     ray_length -- length of every ray in metres; a ray that hits nothing reads distance 1
-    AGVArena and run() refuse a scene whose sizes and places make no sense (check_scene).
-    """
+    AGVArena and run() refuse a scene whose sizes and places make no sense (check_scene)."""
     name: str
     side: float
     start: tuple
@@ -289,10 +285,8 @@ def cast_rays(origins, angles, half, boxes, centres, radius, ray_length):
 
     origins (n, 2) ray starts inside the walls |x|, |z| <= half; angles (n, R) ray directions
     in radians from +x towards +z; boxes (K, 4) shelves shared by all envs; centres (n, 2) one
-    circle per env (its target).
-    Returns distance (n, R) to the first hit (inf if none within ray_length) and what was hit
-    (n, R): 0 = wall, 1 = target, 2 = nothing.
-    """
+    circle per env (its target). Returns distance (n, R) to the first hit (inf if none within
+    ray_length) and what was hit (n, R): 0 = wall, 1 = target, 2 = nothing."""
     dx, dz = np.cos(angles), np.sin(angles)                          # (n, R)
     # Slab method: the ray is inside a box between its last entry and its first exit. The boxes
     # run along the first axis, not the last: numpy takes a min over a short last axis slowly.
@@ -348,12 +342,11 @@ class AGVArena:
     Reward, Eq. (2): -1/MaxStep every decision; R_GOAL on the decision whose physics steps
     bring the agent to touch the target (centre distance <= 1.0), which terminates the episode.
     MaxStep decisions truncate it. A finished copy restarts at once (same-step auto-reset): the
-    returned obs is the first of its new episode, info["final_obs"] holds the obs it ended in
-    (for unfinished copies, the same as the returned obs) and info["_final_obs"] says which
-    copies finished; info["episode"] = {"r": return, "l": length, "spot": the target's index in
-    scene.targets} is valid where info["_episode"] (the same mask) is True, as in Gymnasium's
-    RecordEpisodeStatistics.
-    """
+    returned obs is the first of its new episode, info["final_obs"] the obs it ended in (for
+    unfinished copies, the returned obs) and info["_final_obs"] says which copies finished;
+    info["episode"] = {"r": return, "l": length, "spot": the target's index in scene.targets}
+    is valid where info["_episode"] (the same mask) is True, as in Gymnasium's
+    RecordEpisodeStatistics."""
 
     def __init__(self, scene, num_envs=1, seed=None, target_obs="world",
                  decision_period=DECISION_PERIOD):
@@ -565,8 +558,7 @@ class RewardNormaliser:
 
     The RND paper's recipe: keep a per-env discounted sum R <- gamma R + r, track its variance
     over time and envs, and scale rewards by 1 / std(R) so that one reward scale fits any task.
-    The sum runs on across episode ends (RND's non-episodic view); it only sets a scale.
-    """
+    The sum runs on across episode ends (RND's non-episodic view); it only sets a scale."""
 
     def __init__(self, num_envs, gamma, window=math.inf):
         self.ret, self.gamma, self.rms = np.zeros(num_envs), gamma, RunningMeanStd(window=window)
@@ -609,8 +601,7 @@ class ActorCritic(nn.Module):
 
     The env receives the sample clipped to [-1, 1]; PPO stores the unclipped sample and its
     log-prob, so Eq. (5)'s ratio compares probabilities of the same action. `std_max` > 0 caps
-    the std: noise wider than the action box is mostly clipped away by the env.
-    """
+    the std: noise wider than the action box is mostly clipped away by the env."""
 
     def __init__(self, hidden=128, layers=2, std_max=0.0, heads=1):
         super().__init__()
@@ -637,9 +628,8 @@ class ActorCritic(nn.Module):
 
 # The observation columns RND's networks see (Config.rnd_input). "all" is the paper's: the whole
 # normalised observation, 68 of whose 76 numbers are rays, and rays in one aisle look like rays
-# in the next. "position" is the AGV's and the target's x, z (columns 0, 2, 3, 5; with
-# target_obs "agent", the target's from the AGV): novel then means a place not yet been to, with
-# this target.
+# in the next. "position" is the AGV's and the target's x, z (columns 0, 2, 3, 5; with target_obs
+# "agent", the target's from the AGV): novel then means a place not yet visited with this target.
 RND_INPUTS = {"all": list(range(OBS_DIM)), "position": [0, 2, 3, 5]}
 
 
@@ -703,12 +693,11 @@ def gae(r, v, v_next, terminated, done, gamma, lam):
 
     r, v (T, N): rewards and V(s_t); v_next (T, N): V(s_{t+1}), where s_{t+1} is the final obs
     of an episode that ended at t; terminated, done (T, N) booleans (done = terminated or
-    truncated). A terminated episode has no future (no bootstrap); a truncated one was cut
-    by MaxStep, so its future is bootstrapped from V(final obs). The recursion stops at any end.
-    Eq. (4) of the paper (its discount is called beta there, its sum starts at t' > t; the
-    usual one, here, at t' = t) is the lam = 1 case: A_t = sum_{t' >= t} gamma^(t'-t) r_t' -
-    V(s_t), bootstrapped at the horizon.
-    """
+    truncated). A terminated episode has no future (no bootstrap); a truncated one was cut by
+    MaxStep, so its future is bootstrapped from V(final obs). The recursion stops at any end.
+    Eq. (4) of the paper (its discount is called beta there, its sum starts at t' > t; the usual
+    one, here, at t' = t) is the lam = 1 case: A_t = sum_{t' >= t} gamma^(t'-t) r_t' - V(s_t),
+    bootstrapped at the horizon."""
     delta = r + gamma * v_next * (1.0 - terminated) - v   # the TD errors, for all t at once
     carry = gamma * lam * (1.0 - done)   # how much of A_t+1 flows back into A_t: 0 at an end
     adv, last = np.zeros_like(r), 0.0
@@ -1531,8 +1520,7 @@ def own_run_problem(out, model, ckpt, rows, on_disk):
 
 
 def state_of(part):
-    """A part of train()'s state as tensors and numbers: a network's or Adam's state_dict, a
-    normaliser's statistics."""
+    """A part of train()'s state as tensors and numbers (a state_dict, a normaliser's stats)."""
     if hasattr(part, "var"):   # a RunningMeanStd
         return {"mean": torch.as_tensor(part.mean), "var": torch.as_tensor(part.var),
                 "count": float(part.count)}
@@ -1775,8 +1763,7 @@ def say(*args, file=None, **kw):
 
 
 def lock_exclusively(f):
-    """Lock the open file f for this process alone, or raise OSError if another holds it. The
-    operating system releases the lock when the process ends, however it ends."""
+    """Lock the open file f for this process alone, or raise OSError if another holds it."""
     if fcntl is not None:
         fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
     elif msvcrt is not None:
@@ -2016,12 +2003,11 @@ GIF_SECONDS = 20.0   # the longest a whole episode.gif plays: under 3 MB at 600 
 
 
 def animate(model_path, path, episodes=1, seed=0, seconds=10.0, fps=12):
-    """episode.gif: the deterministic policy driving, its fading trail, the episode's target
-    and its 17 rays coloured by what they hit (solid: the 360-degree sensor; dashed: the
-    forward one), the step, the return so far, r_i on a log scale, and at each episode's end
-    a banner of how it ended (held for a second). Every `stride`-th step is drawn, so that an
-    episode plays in at most `seconds` and all in at most GIF_SECONDS. Returns the number of
-    frames and each episode's outcome."""
+    """episode.gif: the deterministic policy driving, its fading trail, the episode's target and its
+    17 rays coloured by what they hit (solid: the 360-degree sensor; dashed: the forward one), the
+    step, the return so far, r_i on a log scale, and at each episode's end a banner of how it ended
+    (held for a second). Every `stride`-th step is drawn, so that an episode plays in at most
+    `seconds` and all in at most GIF_SECONDS. Returns the frame count and each episode's outcome."""
     from matplotlib.animation import PillowWriter
     from matplotlib.collections import LineCollection
     from matplotlib.patches import Circle
