@@ -17,8 +17,7 @@ What follows train() serves other purposes, each part pointed to where it is use
   Run files       run(): config.json, metrics.csv, model.pt, resume, signals, the progress line
   Evaluation and figures, the study (--compare), --benchmark, --explain, the command line
 
-Run:  python rnd_ppo_agv.py --scene simple_static      (trains RND-PPO; --algo ppo: baseline)
-"""
+Run:  python rnd_ppo_agv.py --scene simple_static      (trains RND-PPO; --algo ppo: baseline)"""
 from __future__ import annotations
 
 import argparse
@@ -66,14 +65,12 @@ COMMON = "common settings"
 HYPER = "Algorithm 1's hyper-parameters (the paper gives no values)"
 DIFFER = "where we differ from Algorithm 1 (README: What differs from the paper)"
 RESEARCH = "research switches (beyond the paper)"
-# The arms: the PPO baseline, the paper's RND-PPO, and RND-PPO with an episodic count on r_i,
-# an idea from another paper (NGU) that goes beyond this one: an arm of its own.
+# The arms: the PPO baseline, the paper's RND-PPO, and RND-PPO with NGU's episodic count on r_i
 ALGOS = ("ppo", "rnd_ppo", "rnd_ppo_count")
 RND_ALGOS = ("rnd_ppo", "rnd_ppo_count")   # the arms with a curiosity (beta, f_hat, r_i)
 ALGO_LABELS = {"ppo": "PPO", "rnd_ppo": "RND-PPO",
                "rnd_ppo_count": "RND-PPO + episodic count (beyond the paper)"}
-# The settings an arm has of its own (README: how the defaults were chosen). Config fills them
-# in from here when they are not given.
+# Each arm's own settings (README: how the defaults were chosen), filled in by Config if not given
 ALGO_DEFAULTS = {"gamma": {"ppo": 0.99, "rnd_ppo": 0.999, "rnd_ppo_count": 0.999},
                  "std_max": {"ppo": 0.0, "rnd_ppo": 1.0, "rnd_ppo_count": 1.0},
                  "episodic_cell": {"ppo": 0.0, "rnd_ppo": 0.0, "rnd_ppo_count": 2.0}}
@@ -131,8 +128,7 @@ class Config:
                                "ML-Agents' default: 5e-3)")
     vf_coef: float = _setting(0.5, "weight of the critic's squared error on line 19 (not in "
                               "the paper)")
-    max_grad_norm: float = _setting(0.5, "gradient norm clip of each PPO step (not in the "
-                                    "paper)")
+    max_grad_norm: float = _setting(0.5, "gradient norm clip of each PPO step (not in the paper)")
     hidden: int = _setting(128, "units per hidden layer of policy and critic (not in the "
                            "paper; ML-Agents' default: 128)")
     layers: int = _setting(2, "hidden layers of policy and critic (not in the paper; "
@@ -228,8 +224,7 @@ class Scene:
     max_steps  -- MaxStep: decisions before an episode is truncated; also sets Eq. (2)'s
                   per-step penalty -1/MaxStep
     ray_length -- length of every ray in metres; a ray that hits nothing reads distance 1
-    AGVArena and run() refuse a scene whose sizes and places make no sense (check_scene).
-    """
+    AGVArena and run() refuse a scene whose sizes and places make no sense (check_scene)."""
     name: str
     side: float
     start: tuple
@@ -237,7 +232,6 @@ class Scene:
     shelves: tuple
     max_steps: int
     ray_length: float
-
 
     @property
     def boxes(self):
@@ -292,10 +286,8 @@ def cast_rays(origins, angles, half, boxes, centres, radius, ray_length):
 
     origins (n, 2) ray starts inside the walls |x|, |z| <= half; angles (n, R) ray directions
     in radians from +x towards +z; boxes (K, 4) shelves shared by all envs; centres (n, 2) one
-    circle per env (its target).
-    Returns distance (n, R) to the first hit (inf if none within ray_length) and what was hit
-    (n, R): 0 = wall, 1 = target, 2 = nothing.
-    """
+    circle per env (its target). Returns distance (n, R) to the first hit (inf if none within
+    ray_length) and what was hit (n, R): 0 = wall, 1 = target, 2 = nothing."""
     dx, dz = np.cos(angles), np.sin(angles)                          # (n, R)
     # Slab method: the ray is inside a box between its last entry and its first exit. The boxes
     # run along the first axis, not the last: numpy takes a min over a short last axis slowly.
@@ -351,12 +343,11 @@ class AGVArena:
     Reward, Eq. (2): -1/MaxStep every decision; R_GOAL on the decision whose physics steps
     bring the agent to touch the target (centre distance <= 1.0), which terminates the episode.
     MaxStep decisions truncate it. A finished copy restarts at once (same-step auto-reset): the
-    returned obs is the first of its new episode, info["final_obs"] holds the obs it ended in
-    (for unfinished copies, the same as the returned obs) and info["_final_obs"] says which
-    copies finished; info["episode"] = {"r": return, "l": length, "spot": the target's index in
-    scene.targets} is valid where info["_episode"] (the same mask) is True, as in Gymnasium's
-    RecordEpisodeStatistics.
-    """
+    returned obs is the first of its new episode, info["final_obs"] the obs it ended in (for
+    unfinished copies, the returned obs) and info["_final_obs"] says which copies finished;
+    info["episode"] = {"r": return, "l": length, "spot": the target's index in scene.targets}
+    is valid where info["_episode"] (the same mask) is True, as in Gymnasium's
+    RecordEpisodeStatistics."""
 
     def __init__(self, scene, num_envs=1, seed=None, target_obs="world",
                  decision_period=DECISION_PERIOD):
@@ -381,9 +372,8 @@ class AGVArena:
         self.bodies, self.target_bodies = [], []
         for i, (ox, oz) in enumerate(self.origins):
             for x0, z0, x1, z1 in self.scene.boxes:
-                box = pymunk.Poly(self.space.static_body, [(ox + x0, oz + z0), (ox + x1, oz + z0),
-                                                           (ox + x1, oz + z1), (ox + x0, oz + z1)],
-                                   radius=CONTACT_SKIN)
+                box = pymunk.Poly.create_box_bb(self.space.static_body, pymunk.BB(
+                    ox + x0, oz + z0, ox + x1, oz + z1), radius=CONTACT_SKIN)
                 self._add_shape(box, WALL, i)
             body = pymunk.Body(AGV_MASS, math.inf)  # infinite moment: the AGV does not rotate
             self.space.add(body)
@@ -569,8 +559,7 @@ class RewardNormaliser:
 
     The RND paper's recipe: keep a per-env discounted sum R <- gamma R + r, track its variance
     over time and envs, and scale rewards by 1 / std(R) so that one reward scale fits any task.
-    The sum runs on across episode ends (RND's non-episodic view); it only sets a scale.
-    """
+    The sum runs on across episode ends (RND's non-episodic view); it only sets a scale."""
 
     def __init__(self, num_envs, gamma, window=math.inf):
         self.ret, self.gamma, self.rms = np.zeros(num_envs), gamma, RunningMeanStd(window=window)
@@ -613,8 +602,7 @@ class ActorCritic(nn.Module):
 
     The env receives the sample clipped to [-1, 1]; PPO stores the unclipped sample and its
     log-prob, so Eq. (5)'s ratio compares probabilities of the same action. `std_max` > 0 caps
-    the std: noise wider than the action box is mostly clipped away by the env.
-    """
+    the std: noise wider than the action box is mostly clipped away by the env."""
 
     def __init__(self, hidden=128, layers=2, std_max=0.0, heads=1):
         super().__init__()
@@ -641,9 +629,8 @@ class ActorCritic(nn.Module):
 
 # The observation columns RND's networks see (Config.rnd_input). "all" is the paper's: the whole
 # normalised observation, 68 of whose 76 numbers are rays, and rays in one aisle look like rays
-# in the next. "position" is the AGV's and the target's x, z (columns 0, 2, 3, 5; with
-# target_obs "agent", the target's from the AGV): novel then means a place not yet been to, with
-# this target.
+# in the next. "position" is the AGV's and the target's x, z (columns 0, 2, 3, 5; with target_obs
+# "agent", the target's from the AGV): novel then means a place not yet visited with this target.
 RND_INPUTS = {"all": list(range(OBS_DIM)), "position": [0, 2, 3, 5]}
 
 
@@ -707,12 +694,11 @@ def gae(r, v, v_next, terminated, done, gamma, lam):
 
     r, v (T, N): rewards and V(s_t); v_next (T, N): V(s_{t+1}), where s_{t+1} is the final obs
     of an episode that ended at t; terminated, done (T, N) booleans (done = terminated or
-    truncated). A terminated episode has no future (no bootstrap); a truncated one was cut
-    by MaxStep, so its future is bootstrapped from V(final obs). The recursion stops at any end.
-    Eq. (4) of the paper (its discount is called beta there, its sum starts at t' > t; the
-    usual one, here, at t' = t) is the lam = 1 case: A_t = sum_{t' >= t} gamma^(t'-t) r_t' -
-    V(s_t), bootstrapped at the horizon.
-    """
+    truncated). A terminated episode has no future (no bootstrap); a truncated one was cut by
+    MaxStep, so its future is bootstrapped from V(final obs). The recursion stops at any end.
+    Eq. (4) of the paper (its discount is called beta there, its sum starts at t' > t; the usual
+    one, here, at t' = t) is the lam = 1 case: A_t = sum_{t' >= t} gamma^(t'-t) r_t' - V(s_t),
+    bootstrapped at the horizon."""
     delta = r + gamma * v_next * (1.0 - terminated) - v   # the TD errors, for all t at once
     carry = gamma * lam * (1.0 - done)   # how much of A_t+1 flows back into A_t: 0 at an end
     adv, last = np.zeros_like(r), 0.0
@@ -1426,11 +1412,10 @@ class RunFiles:
         try:
             lock_exclusively(self.lock)
         except OSError:
-            try:
+            other = "?"
+            with contextlib.suppress(OSError):   # Windows: the locked byte cannot be read
                 self.lock.seek(0)
                 other = self.lock.read().strip() or "?"
-            except OSError:   # Windows: the locked byte cannot be read
-                other = "?"
             self.lock = self.lock.close()
             raise RunError(f"{self.out} is being written by another process (pid {other}); "
                            "wait for it to end, or stop it") from None
@@ -1589,8 +1574,7 @@ def own_run_problem(out, model, ckpt, rows, on_disk):
 
 
 def state_of(part):
-    """A part of train()'s state as tensors and numbers: a network's or Adam's state_dict, a
-    normaliser's statistics."""
+    """A part of train()'s state as tensors and numbers (a state_dict, a normaliser's stats)."""
     if hasattr(part, "var"):   # a RunningMeanStd
         return {"mean": torch.as_tensor(part.mean), "var": torch.as_tensor(part.var),
                 "count": float(part.count)}
@@ -1741,8 +1725,7 @@ def load_part(part, ckpt, name, path):
     try:
         load_state(part, ckpt[name])
     except (RuntimeError, KeyError, TypeError, ValueError, AttributeError) as e:
-        raise RunError(f"{path}: its {name} does not fit its settings ({first_line(e)})") \
-            from None
+        raise RunError(f"{path}: its {name} does not fit its settings ({first_line(e)})") from None
 
 
 def first_line(error):   # the gist of an error message: its first sentence
@@ -1834,8 +1817,7 @@ def say(*args, file=None, **kw):
 
 
 def lock_exclusively(f):
-    """Lock the open file f for this process alone, or raise OSError if another holds it. The
-    operating system releases the lock when the process ends, however it ends."""
+    """Lock the open file f for this process alone, or raise OSError if another holds it."""
     if fcntl is not None:
         fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
     elif msvcrt is not None:
@@ -1943,8 +1925,7 @@ def novelty(model_path, grid=40, target=None):
     with torch.inference_mode():
         r_i = rnd.r_i(torch.as_tensor(obs_norm.normalise(arena._observe(np.arange(len(points)))))
                       ).numpy()
-    inside = np.array([any(box_distance(p, s) < AGV_RADIUS for s in scene.shelves)
-                       for p in points])
+    inside = np.array([any(box_distance(p, s) < AGV_RADIUS for s in scene.shelves) for p in points])
     return xs, zs, np.where(inside, np.nan, r_i).reshape(grid, grid), scene
 
 
@@ -2076,12 +2057,11 @@ GIF_SECONDS = 20.0   # the longest a whole episode.gif plays: under 3 MB at 600 
 
 
 def animate(model_path, path, episodes=1, seed=0, seconds=10.0, fps=12):
-    """episode.gif: the deterministic policy driving, its fading trail, the episode's target
-    and its 17 rays coloured by what they hit (solid: the 360-degree sensor; dashed: the
-    forward one), the step, the return so far, r_i on a log scale, and at each episode's end
-    a banner of how it ended (held for a second). Every `stride`-th step is drawn, so that an
-    episode plays in at most `seconds` and all in at most GIF_SECONDS. Returns the number of
-    frames and each episode's outcome."""
+    """episode.gif: the deterministic policy driving, its fading trail, the episode's target and its
+    17 rays coloured by what they hit (solid: the 360-degree sensor; dashed: the forward one), the
+    step, the return so far, r_i on a log scale, and at each episode's end a banner of how it ended
+    (held for a second). Every `stride`-th step is drawn, so that an episode plays in at most
+    `seconds` and all in at most GIF_SECONDS. Returns the frame count and each episode's outcome."""
     from matplotlib.animation import PillowWriter
     from matplotlib.collections import LineCollection
     from matplotlib.patches import Circle
@@ -2103,10 +2083,9 @@ def animate(model_path, path, episodes=1, seed=0, seconds=10.0, fps=12):
     caption = fig.text(0.5, 0.985, "", ha="center", va="top", fontsize=12, family="monospace")
     banner = ax.text(0.5, 0.5, "", transform=ax.transAxes, ha="center", va="center", zorder=9,
                      fontsize=16, bbox=dict(fc="white", ec="0.3", alpha=0.9))
-    for colour, label, style in (("0.35", "ray hits a wall", "-"), ("red", "ray hits the target",
-                                 "-"), ("0.8", "ray hits nothing", "-"),
-                                 ("0.35", "forward sensor", "--")):
-        ax.plot([], [], color=colour, ls=style, label=label)
+    for colour, label in (("0.35", "ray hits a wall"), ("red", "ray hits the target"),
+                          ("0.8", "ray hits nothing"), ("0.35", "forward sensor")):
+        ax.plot([], [], color=colour, ls="--" if label == "forward sensor" else "-", label=label)
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.09), ncol=3, fontsize=10)
     r_i_all = [f["r_i"] for ep in recorded for f in ep if f["r_i"] is not None]
     if r_i_all:   # r_i now, on a log scale from a tenth of its smallest to its largest
@@ -2185,8 +2164,7 @@ def plot_novelty_maps(out, path):
             for t in scene.targets]
     values = np.concatenate([m[2][np.isfinite(m[2])] for row in maps for m in row])
     norm = LogNorm(vmin=max(values.min(), 1e-3), vmax=values.max())
-    fig, axes = pyplot().subplots(len(maps), 4, figsize=(15, 3.7 * len(maps) + 0.5),
-                                  squeeze=False)
+    fig, axes = pyplot().subplots(len(maps), 4, figsize=(15, 3.7 * len(maps) + 0.5), squeeze=False)
     for row, target, panels in zip(axes, scene.targets, maps):
         for ax, pct, (xs, zs, r_i, _) in zip(row, SNAPSHOTS + (100,), panels):
             im = ax.imshow(r_i, origin="lower", extent=(xs[0], xs[-1], zs[0], zs[-1]),
@@ -2309,8 +2287,7 @@ def run_status(cfg):
     if problem:
         return f"its model.pt {problem}"
     step = ckpt["global_step"]
-    return "done" if step >= cfg.total_timesteps and rows[-1]["global_step"] == step \
-        else "partial"
+    return "done" if step >= cfg.total_timesteps and rows[-1]["global_step"] == step else "partial"
 
 
 def evaluation(out, episodes=100):
@@ -2318,10 +2295,9 @@ def evaluation(out, episodes=100):
     model.pt with the step of the model it rates (evaluated again when model.pt moves on)."""
     path, model = os.path.join(out, "eval.json"), snapshot_path(out, 100)
     step = load_checkpoint(model)["global_step"]
-    try:
+    saved = {}
+    with contextlib.suppress(OSError, RunError):   # none yet, or damaged: it is only a cache
         saved = read_json(path)
-    except (OSError, RunError):   # none yet, or damaged: it is only a cache
-        saved = {}
     if saved.get("global_step") != step or saved.get("episodes") != episodes:
         saved = dict(success_rate=evaluate(model, episodes)["success_rate"], global_step=step,
                      episodes=episodes)
@@ -2407,8 +2383,7 @@ def run_all(cfgs, jobs):
                     status = "killed"
                 except Exception as e:   # a run's own fault: named, the others go on
                     status = "failed"
-                    say(f"{cfg.scene} {cfg.algo} seed {cfg.seed}: {first_line(e)}",
-                        file=sys.stderr)
+                    say(f"{cfg.scene} {cfg.algo} seed {cfg.seed}: {first_line(e)}", file=sys.stderr)
                 if status != "done":
                     unfinished.append(run_dir(cfg))
                     if status == "interrupted" and not stop.is_set():   # a worker was
@@ -2717,8 +2692,8 @@ def explain_lines(record, cfg, total):
         if cfg.episodic_cell:
             text += [f"(the count, beyond the paper) r_i divided by the root of this "
                      f"episode's visits to the AGV's {cfg.episodic_cell:g} m cell:",
-                     "  1 / sqrt(visits) "
-                     f"{stats(record['episodic_factor'])}", f"  r_i then {stats(record['r_i'])}"]
+                     f"  1 / sqrt(visits) {stats(record['episodic_factor'])}",
+                     f"  r_i then {stats(record['r_i'])}"]
     else:
         text = ["PPO: no intrinsic reward, the predictor is not trained (r_i = 0)"]
     yield "Lines 7-12", "for N_pre steps: r_i = ||f_hat(s_t+1) - f(s_t+1)||^2 (Eq. 3), and " \
@@ -2829,8 +2804,8 @@ def build_parser():
                          "(its settings; --total-timesteps may extend it)")
     actions.add_argument("--eval", metavar="MODEL_PT", help="evaluate this model.pt's "
                          "deterministic policy (the mean action)")
-    actions.add_argument("--compare", action="store_true", help="the study: the three --algo arms on "
-                         f"seeds 1..--seeds of --scene (or all), {STUDY_STEPS:,} steps each")
+    actions.add_argument("--compare", action="store_true", help="the study: the three --algo arms "
+                         f"on seeds 1..--seeds of --scene (or all), {STUDY_STEPS:,} steps each")
     actions.add_argument("--explain", action="store_true", help="print what each line of "
                          "Algorithm 1 produces in one iteration (writes nothing)")
     actions.add_argument("--benchmark", action="store_true",
@@ -2863,10 +2838,8 @@ def study(given, seeds, jobs):
     if "out" in given:
         raise ValueError("--compare writes runs/<scene>__<algo>__s<seed>/; drop --out")
     if not (1 <= seeds <= 1000 and 1 <= jobs <= 64):
-        raise ValueError(f"--seeds must lie in 1..1000 and --jobs in 1..64, got {seeds} and "
-                         f"{jobs}")
-    scenes = list(SCENES) if given.get("scene") == "all" else \
-        [given.get("scene", Config.scene)]
+        raise ValueError(f"--seeds must lie in 1..1000 and --jobs in 1..64, got {seeds} and {jobs}")
+    scenes = list(SCENES) if given.get("scene") == "all" else [given.get("scene", Config.scene)]
     cfg = Config(**{**given, "total_timesteps": given.get("total_timesteps", STUDY_STEPS)})
     for scene, algo in ((s, a) for s in scenes for a in ALGOS):
         validate(dataclasses.replace(for_algo(cfg, algo), scene=scene))
