@@ -70,7 +70,7 @@ ALGOS = ("ppo", "rnd_ppo", "rnd_ppo_count")
 RND_ALGOS = ("rnd_ppo", "rnd_ppo_count")   # the arms with a curiosity (beta, f_hat, r_i)
 ALGO_LABELS = {"ppo": "PPO", "rnd_ppo": "RND-PPO",
                "rnd_ppo_count": "RND-PPO + episodic count (beyond the paper)"}
-# Each arm's own settings (README: how the defaults were chosen), filled in by Config if not given
+# Each arm's own settings (figures/research.md: the tuning rounds), filled in by Config if not given
 ALGO_DEFAULTS = {"gamma": {"ppo": 0.99, "rnd_ppo": 0.999, "rnd_ppo_count": 0.999},
                  "std_max": {"ppo": 0.0, "rnd_ppo": 1.0, "rnd_ppo_count": 1.0},
                  "episodic_cell": {"ppo": 0.0, "rnd_ppo": 0.0, "rnd_ppo_count": 2.0}}
@@ -784,7 +784,7 @@ def total_loss(agent, mb, cfg):
 #               none: --decision-period), chosen as at 2 and 1 the PPO baseline fails
 #               simple_static, which the paper's PPO solves; MaxStep counts decisions
 # rnd_ppo_count also divides r_i by the root of this episode's visits to the AGV's cell
-# (EpisodicCount, NGU's count form; README: How a run fails).
+# (EpisodicCount, NGU's count form; README: What RND does, How a run fails).
 
 EPISODE_WINDOW = 100      # metrics average the last 100 finished episodes
 SOLVED_RETURN = 4.8       # where the paper's curves end: 5 - (length - 1) / MaxStep, nearly always
@@ -980,7 +980,7 @@ def train(cfg, start=None):
                 episodic_factor = episodic.factor(batch["s_next"][..., [0, 2]], batch["done"])
                 r_i = r_i * episodic_factor
         # Lines 13-14: normalise r_i by the running std of its discounted return; r_e too
-        # with --norm-r-e, as the paper writes it (off: see the README's "How a run fails")
+        # with --norm-r-e, as the paper writes it (off: figures/research.md, How a run fails)
         r_i_hat, r_e_hat = r_i, batch["r_e"]
         if rnd_on:
             r_i_norm.update(r_i)
@@ -1258,7 +1258,7 @@ def box_distance(point, box):   # from a point (x, z) to an axis-aligned box (0 
 METRICS = ("global_step", "wall_s", "sps", "return_mean", "ep_len_mean", "success_rate",
            "episodes", "r_i_mean", "policy_loss", "value_loss", "rnd_loss", "entropy",
            "approx_kl", "lr",
-           # the diagnosis of a run (see the README's "How a run fails"): the share of sampled
+           # the diagnosis of a run (figures/research.md, How a run fails): the share of sampled
            # action values the env clips, the policy's mean |mu| and std, what each reward
            # normaliser divides by, the iteration's largest |r_e_hat| and |r_i_hat|, and the
            # critic's explained variance on T_m (1: perfect; 0: no better than the mean)
@@ -1364,8 +1364,8 @@ class RunFiles:
         self.terminal = not quiet and sys.stdout.isatty()   # one progress line, refreshed
 
     def start(self, resume, ckpt, overwrite):
-        """Lock, check, then write config.json and metrics.csv: a fresh run refuses a directory
-        that holds a run (unless `overwrite`: then it removes RUN_FILES)."""
+        """Under take_lock's lock: check, then write config.json and metrics.csv. A fresh run
+        refuses a directory that holds a run (unless `overwrite`: then it removes RUN_FILES)."""
         model, config = snapshot_path(self.out, 100), os.path.join(self.out, "config.json")
         for path in (self.metrics, config):
             if os.path.exists(path) and not os.path.isfile(path):
@@ -2246,7 +2246,7 @@ def figure_tag(cfg, seeds):
 
 
 def study_runs(cfg, scene, seeds):
-    """The configs of one study: both algorithms on seeds 1..seeds, all else as in cfg."""
+    """The configs of one study: the three arms on seeds 1..seeds, all else as in cfg."""
     return {algo: [dataclasses.replace(for_algo(cfg, algo), scene=scene, seed=k, out=os.path.join(
         "runs", f"{scene}__{algo}__s{k}{study_tag(cfg)}")) for k in range(1, seeds + 1)]
         for algo in ALGOS}
