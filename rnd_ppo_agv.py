@@ -2207,7 +2207,7 @@ def plot_training_trajectories(outs, path, episodes=6):
         for ax, pct in zip(row, SNAPSHOTS + (100,)):
             result = evaluate(snapshot_path(out, pct), episodes)
             draw_paths(ax, result)
-            ax.set_title(f"{ALGO_LABELS[algo]}, seed {result['seed']}, {pct} % trained: "
+            ax.set_title(f"{ALGO_LABELS[algo]},\nseed {result['seed']}, {pct} % trained: "
                          f"{result['success'].sum()} of {episodes} reach", fontsize=9)
     fig.suptitle("deterministic policy (the mean action); green: reached the target, purple: "
                  "truncated at MaxStep", fontsize=10)
@@ -2508,10 +2508,9 @@ def results_markdown(table):
     """The README's results table from compare()'s rows. The median counts every seed, one
     that never got there as later than any (so it is "-" once half the seeds failed); the
     intervals say what so few seeds can tell apart."""
-    lines = [f"| scene | algo | seeds that reached {SOLVED_RETURN} (95 % interval of the rate) | "
-             "steps to it: median of all seeds (95 % bootstrap interval) | paper (one run) | "
-             f"fell back below {FELL_BELOW} | final return | final episode length | "
-             "deterministic success (100 episodes) | random policy success |", "| --- " * 10 + "|"]
+    lines = [f"| scene | algo | seeds at {SOLVED_RETURN} (95 % interval) | median step to it (95 % "
+             f"interval) | paper (one run) | fell below {FELL_BELOW} | final return | final "
+             "length | deterministic success | random success |", "| --- " * 10 + "|"]
     for r in table:
         mega = lambda x: f"{x / 1e6:.2f}M" if math.isfinite(x) else f">{r['budget'] / 1e6:g}M"
         got = [x[0] for x in r["solved"] if x]
