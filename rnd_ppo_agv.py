@@ -89,9 +89,9 @@ class Config:
                           "MaxStep, reward and sensors: the paper's; shelves: ours)", COMMON)
     algo: str = _setting("rnd_ppo", "rnd_ppo: the paper's RND-PPO; ppo: the baseline, the same "
                          "loop without r_i (beta 0, f_hat untrained) with one value head (it "
-                         "has one reward), and gamma 0.99 and no std cap (its own best, rounds 8 "
-                         "and 2); rnd_ppo_count: RND-PPO with r_i divided by an episodic count "
-                         "(beyond the paper)", COMMON)
+                         "has one reward), and gamma 0.99 and no std cap (its own best: "
+                         "figures/research.md); rnd_ppo_count: RND-PPO with r_i divided by an "
+                         "episodic count (beyond the paper)", COMMON)
     seed: int = _setting(1, "seeds torch, numpy and the arena", COMMON)
     total_timesteps: int = _setting(300_000, "training length in decisions, summed over envs "
                                     "(the paper's budget: 1M)", COMMON)
@@ -1160,7 +1160,7 @@ def warn_if_unreachable(scene, period=DECISION_PERIOD):
         if route == math.inf:
             warnings.warn(f"scene {scene.name!r}: the AGV cannot reach target {target} from "
                           "the start: the shelves leave no way wide enough", stacklevel=3)
-    if math.inf > np.mean(routes) > solved_limit(scene):
+    if math.inf not in routes and not in_reach(scene, period):
         warnings.warn(f"scene {scene.name!r}: at {period} physics steps per decision its routes "
                       f"take at least {np.mean(routes):.0f} decisions on average, more than the "
                       f"{solved_limit(scene)} that a return of {SOLVED_RETURN} allows: 4.8 is "
@@ -1174,15 +1174,21 @@ def solved_limit(scene):   # the longest episode whose return, 5 - (length - 1) 
 def route_decisions(scene, period=DECISION_PERIOD):
     """For each target, the fewest decisions from the start to touching it, at top speed on
     both axes (acceleration ignored: a little fewer than any policy needs); inf: no way."""
-    if repr(scene) not in ROUTE_METRES:   # every arena of a layout would flood the same grid
-        res = max(0.1, scene.side / 200)
-        moves, (x, z) = reachable_cells(scene, res)
-        near = [(moves >= 0) & (np.hypot(x - tx, z - tz) <= AGV_RADIUS + TARGET_RADIUS)
-                for tx, tz in scene.targets]
-        ROUTE_METRES[repr(scene)] = [moves[n].min() * res if n.any() else math.inf
-                                     for n in near]
     return [m if m == math.inf else math.ceil(m / (TOP_SPEED * period * PHYSICS_DT) - 1e-9)
-            for m in ROUTE_METRES[repr(scene)]]
+            for m in route_metres(scene)]
+
+
+@functools.cache   # once per layout, like warn_if_unreachable: the flood fill is the same
+def route_metres(scene):   # each target's shortest way from the start, in max(|dx|, |dz|)
+    res = max(0.1, scene.side / 200)
+    moves, (x, z) = reachable_cells(scene, res)
+    near = [(moves >= 0) & (np.hypot(x - tx, z - tz) <= AGV_RADIUS + TARGET_RADIUS)
+            for tx, tz in scene.targets]
+    return tuple(moves[n].min() * res if n.any() else math.inf for n in near)
+
+
+def in_reach(scene, period=DECISION_PERIOD):   # can a policy's mean route return 4.8 at all?
+    return np.mean(route_decisions(scene, period)) <= solved_limit(scene)
 
 
 def route_table(period=DECISION_PERIOD):
@@ -1193,13 +1199,9 @@ def route_table(period=DECISION_PERIOD):
     for scene in SCENES.values():
         routes = route_decisions(scene, period)
         lines.append(f"| {scene.name} | {scene.max_steps} | {solved_limit(scene)} decisions | "
-                     f"{', '.join(map(str, routes))} decisions | " + (
-                         "in reach" if np.mean(routes) <= solved_limit(scene) else "out of reach")
-                     + " |")
+                     f"{', '.join(map(str, routes))} decisions | "
+                     f"{'in reach' if in_reach(scene, period) else 'out of reach'} |")
     return "\n".join(lines)
-
-
-ROUTE_METRES = {}   # repr(scene) -> the length of each target's shortest way, max(|dx|, |dz|)
 
 
 def can_touch(scene, target, res=0.1):   # can the AGV get to touch `target` from the start?
@@ -2467,9 +2469,8 @@ def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
             table.append(dict(scene=scene, algo=algo, solved=[solved_at(m) for m in ms],
                               seeds=seeds, budget=cfg.total_timesteps, random=random_success(
                                   scene, decision_period=cfg.decision_period),
-                              paper=PAPER_STEPS.get(scene, {}).get(algo), reach=np.mean(
-                                  route_decisions(get_scene(scene), cfg.decision_period))
-                              <= solved_limit(get_scene(scene)),
+                              paper=PAPER_STEPS.get(scene, {}).get(algo),
+                              reach=in_reach(get_scene(scene), cfg.decision_period),
                               final_return=mean_of([m[-1]["return_mean"] for m in ms]),
                               final_len=mean_of([m[-1]["ep_len_mean"] for m in ms]),
                               fell=sum(bool(solved_at(m)) and m[-1]["return_mean"] < FELL_BELOW
