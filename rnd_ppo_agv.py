@@ -1889,18 +1889,19 @@ def evaluate(model_path, episodes=100, render=None, seed=0):
     arena = AGVArena(scene, episodes, seed=seed, target_obs=cfg.target_obs,
                      decision_period=cfg.decision_period)
     obs, _ = arena.reset()
-    paths, running = [[p] for p in arena.positions], np.ones(episodes, bool)
+    track, running = [arena.positions], np.ones(episodes, bool)   # every copy's x, z per step
     success, length = np.zeros(episodes, bool), np.zeros(episodes, int)
     while running.any():
         with torch.inference_mode():
             mean = agent.actor(torch.as_tensor(obs_norm.normalise(obs))).numpy()
         obs, _, term, trunc, info = arena.step(mean)
-        for i in np.flatnonzero(running):
-            paths[i].append(info["final_obs"][i, [0, 2]])
+        track.append(info["final_obs"][:, [0, 2]])   # where its step ended, before a restart
         ended = running & (term | trunc)
         success[ended], length[ended] = term[ended], info["episode"]["l"][ended]
         running &= ~ended
-    result = dict(success_rate=float(success.mean()), paths=[np.array(p) for p in paths],
+    track = np.stack(track, 1)   # (episodes, steps + 1, 2): a path is its episode's part
+    result = dict(success_rate=float(success.mean()),
+                  paths=[path[:n + 1] for path, n in zip(track, length)],
                   mean_steps=float(length[success].mean()) if success.any() else math.nan,
                   success=success, scene=scene, seed=cfg.seed)
     if render:
@@ -2465,10 +2466,10 @@ def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
             plot_training_trajectories(shown, os.path.join(fig_dir, f"{name}_trajectories.png"))
             plot_novelty_maps(run_dir(by_algo["rnd_ppo"][0]),
                               os.path.join(fig_dir, f"{name}_novelty.png"))
+        random = random_success(scene, decision_period=cfg.decision_period)   # for every arm
         for algo, ms in metrics.items():
             table.append(dict(scene=scene, algo=algo, solved=[solved_at(m) for m in ms],
-                              seeds=seeds, budget=cfg.total_timesteps, random=random_success(
-                                  scene, decision_period=cfg.decision_period),
+                              seeds=seeds, budget=cfg.total_timesteps, random=random,
                               paper=PAPER_STEPS.get(scene, {}).get(algo),
                               reach=in_reach(get_scene(scene), cfg.decision_period),
                               final_return=mean_of([m[-1]["return_mean"] for m in ms]),

@@ -1,11 +1,14 @@
 """Tests for rnd_ppo_agv.py, in the file's order: a spec of what it promises.
 
-Run: python -m pytest -q (everything), or python -m pytest -q -m "not slow" (seconds).
+Run: python -m pytest -q (everything), or python -m pytest -q -m "not slow" (under a minute).
 """
+import contextlib
 import dataclasses
+import io
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -1913,22 +1916,43 @@ def test_results_table_counts_failed_seeds_in_the_median_and_runs_that_fell_back
         assert says in agv.results_markdown([{**row, "scene": scene, "paper": paper}])
 
 
-@slow
-def test_compare_trains_the_three_arms_then_reuses_them(tmp_path, monkeypatch, capsys):
+@pytest.fixture(scope="module")
+def one_study(tmp_path_factory):
+    """--compare of one scene, the three arms on seed 1, run once by study() in a folder of its
+    own with a README: (that folder, its Config, what it printed). The tests below read it, or
+    take apart a copy of its runs (study_folders)."""
+    root, printed = tmp_path_factory.mktemp("study"), io.StringIO()
+    (root / "README.md").write_text("<!-- results:start -->\nold\n<!-- results:end -->\n")
+    given = {**TINY, "total_timesteps": 64 + 128, "scene": "simple_static"}
+    with contextlib.chdir(root), contextlib.redirect_stdout(printed):
+        agv.study(given, seeds=1, jobs=2)
+    return root, agv.Config(**given), printed.getvalue()
+
+
+def study_folders(tmp_path, monkeypatch, one_study):
+    """A copy of one_study's run folders in tmp_path, the working directory."""
+    root, cfg, _ = one_study
+    shutil.copytree(root / "runs", tmp_path / "runs")
     monkeypatch.chdir(tmp_path)
-    cfg = agv.Config(**{**TINY, "total_timesteps": 64 + 128})
-    agv.compare(cfg, ["simple_static"], seeds=1, jobs=2)
-    assert "3 runs trained, 0 reused" in capsys.readouterr().out
+    return cfg, {a: type(tmp_path)("runs", f"simple_static__{a}__s1{agv.study_tag(cfg)}")
+                 for a in agv.ALGOS}   # relative, as the study names them
+
+
+@slow
+def test_compare_trains_the_three_arms_then_reuses_them(tmp_path, monkeypatch, capsys, one_study):
+    root, cfg, printed = one_study
+    assert "3 runs trained, 0 reused" in printed
     tag = agv.study_tag(cfg)   # settings other than the study's: their own run directories
     assert tag.startswith("__total_timesteps192") and agv.study_tag(
         agv.Config(total_timesteps=agv.STUDY_STEPS)) == ""
+    study_folders(tmp_path, monkeypatch, one_study)   # a copy, its files' times kept
     runs = [tmp_path / "runs" / f"simple_static__{a}__s1{tag}" for a in agv.ALGOS]
     stamps = [(r / "model.pt").stat().st_mtime_ns for r in runs]
     assert all((r / "eval.json").exists() for r in runs)   # evaluated once, in the pool
     # a study of another number of seeds draws its own figures, beside the README's
     assert agv.figure_tag(cfg, 1) == tag + "__1seeds" and agv.figure_tag(cfg, 5) == tag
-    assert (tmp_path / "figures" / f"simple_static{tag}__1seeds_curves.png").exists()
-    assert not (tmp_path / "figures" / f"simple_static{tag}_curves.png").exists()
+    assert (root / "figures" / f"simple_static{tag}__1seeds_curves.png").exists()
+    assert not (root / "figures" / f"simple_static{tag}_curves.png").exists()
     rows = agv.compare(cfg, ["simple_static"], seeds=1, jobs=2)
     assert "0 runs trained, 3 reused" in capsys.readouterr().out
     assert [(r / "model.pt").stat().st_mtime_ns for r in runs] == stamps
@@ -1943,17 +1967,12 @@ def test_compare_trains_the_three_arms_then_reuses_them(tmp_path, monkeypatch, c
 
 
 @slow
-def test_a_study_of_one_scene_keeps_its_table_apart_and_leaves_the_readme(tmp_path, monkeypatch,
-                                                                           capsys):
-    monkeypatch.chdir(tmp_path)
-    (tmp_path / "README.md").write_text("<!-- results:start -->\nold\n<!-- results:end -->\n")
-    given = {**TINY, "total_timesteps": 64 + 128, "scene": "simple_static"}
-    agv.study(given, seeds=1, jobs=2)
-    tag = agv.study_tag(agv.Config(**given)) + "__1seeds__simple_static"
-    assert (tmp_path / "figures" / f"results{tag}.md").read_text().startswith("| scene |")
-    assert "old" in (tmp_path / "README.md").read_text()
-    out = capsys.readouterr().out   # where it stands, before the table: a line per run
-    lines = out.splitlines()
+def test_a_study_of_one_scene_keeps_its_table_apart_and_leaves_the_readme(one_study):
+    root, cfg, out = one_study
+    tag = agv.study_tag(cfg) + "__1seeds__simple_static"
+    assert (root / "figures" / f"results{tag}.md").read_text().startswith("| scene |")
+    assert "old" in (root / "README.md").read_text()
+    lines = out.splitlines()   # where it stands, before the table: a line per run
     table = lines.index(next(line for line in lines if line.startswith("| scene |")))
     done = [line for line in lines[:table] if line.startswith("[")]
     assert [line[:9] for line in done] == ["[1/3 done", "[2/3 done", "[3/3 done"] and "ETA" in done[-1]
@@ -2123,9 +2142,30 @@ def test_a_second_ctrl_c_during_the_last_save_waits_for_it(tmp_path, monkeypatch
     assert not [p for p in os.listdir(tmp_path) if ".tmp" in p]
 
 
+@pytest.fixture
+def stop_signals_default():
+    """SIGTERM and SIGHUP as a terminal's process has them, even if pytest runs under nohup."""
+    previous = {s: signal.signal(s, signal.SIG_DFL) for s in (signal.SIGTERM, signal.SIGHUP)}
+    yield
+    for s, handler in previous.items():
+        signal.signal(s, handler)
+
+
+def test_a_run_under_nohup_leaves_sighup_ignored_and_every_handler_as_it_found_it():
+    previous = signal.signal(signal.SIGHUP, signal.SIG_IGN)   # what nohup hands a process
+    try:
+        before = {s: signal.getsignal(s) for s in agv.STOP_SIGNALS}
+        with agv.deferred_signals({"now": 0, "saving": False}):
+            assert signal.getsignal(signal.SIGHUP) is signal.SIG_IGN   # the user asked so
+            assert signal.getsignal(signal.SIGINT) is not before[signal.SIGINT]   # caught
+        assert {s: signal.getsignal(s) for s in agv.STOP_SIGNALS} == before
+    finally:
+        signal.signal(signal.SIGHUP, previous)
+
+
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP])
-def test_sigterm_and_sighup_save_the_run_and_exit_with_128_plus_the_signal(signum, tmp_path,
-                                                                          monkeypatch, capsys):
+def test_sigterm_and_sighup_save_the_run_and_exit_with_128_plus_the_signal(
+        signum, tmp_path, monkeypatch, capsys, stop_signals_default):
     real_train = agv.train
 
     def signal_after_two_iterations(*args):
@@ -2245,10 +2285,11 @@ def test_a_run_counts_as_done_only_when_its_model_is_at_the_end(finished_run, tm
 
 
 def study_command(tmp_path, total):
+    sizes = {**TINY, "num_envs": 16, "num_steps": 16, "batch_size": 256}   # 3x TINY's steps/s
     return subprocess.Popen(
         [sys.executable, os.path.abspath(agv.__file__), "--compare", "--scene", "simple_static",
          "--seeds", "1", "--total-timesteps", str(total),
-         *[f"--{k.replace('_', '-')}={v}" for k, v in TINY.items()]],
+         *[f"--{k.replace('_', '-')}={v}" for k, v in sizes.items()]],
         cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
@@ -2265,11 +2306,11 @@ def worker_pids(tmp_path, study):
 
 @slow
 def test_a_study_names_a_run_it_did_not_finish_and_ends_with_its_workers(tmp_path):
-    study = study_command(tmp_path, 60_000)   # a worker interrupted: no table, exit 1
+    study = study_command(tmp_path, 30_000)   # a worker interrupted: no table, exit 1
     os.kill(worker_pids(tmp_path, study)[0], signal.SIGINT)
     output, _ = study.communicate(timeout=120)
     assert study.returncode == 1 and "did not finish" in output and "| scene |" not in output
-    study = study_command(tmp_path, 60_000)   # kill -9 the study: its workers end with it
+    study = study_command(tmp_path, 30_000)   # kill -9 the study: its workers end with it
     pids = worker_pids(tmp_path, study)
     study.kill()
     study.wait()
@@ -2278,13 +2319,13 @@ def test_a_study_names_a_run_it_did_not_finish_and_ends_with_its_workers(tmp_pat
               for p in pids) and time.time() < deadline:
         time.sleep(0.2)
     assert time.time() < deadline, "the workers outlived their study"
-    study = study_command(tmp_path, 60_000)   # the same command goes on, each step once
+    study = study_command(tmp_path, 30_000)   # the same command goes on, each step once
     output, _ = study.communicate(timeout=300)
     assert study.returncode == 0 and "| simple_static | ppo |" in output, output
     for algo in agv.ALGOS:
         steps = [r["global_step"] for r in agv.read_metrics(
             next(tmp_path.glob(f"runs/simple_static__{algo}__s1__*/metrics.csv")))]
-        assert steps == sorted(set(steps)) and steps[-1] >= 60_000
+        assert steps == sorted(set(steps)) and steps[-1] >= 30_000
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -2323,7 +2364,8 @@ def test_a_dropped_terminal_saves_the_run_and_exits_129(tmp_path):
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, agv.__file__, "--total-timesteps", "5000000",
                              "--out", str(out), *TINY_FLAGS], stdin=slave, stdout=slave,
-                            stderr=slave, start_new_session=True)
+                            stderr=slave, start_new_session=True,   # even under nohup:
+                            preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_DFL))
     os.close(slave)
     deadline = time.time() + 60
     while len(rows_of(out / "metrics.csv")) < 4 and time.time() < deadline:
@@ -2376,17 +2418,10 @@ def test_a_checkpoint_is_read_under_the_lock_so_a_second_resume_never_cuts_the_f
     assert steps[-1] == step + 256 and steps == sorted(set(steps))   # nothing cut back
 
 
-def study_folders(tmp_path, monkeypatch, seeds=1):
-    monkeypatch.chdir(tmp_path)
-    cfg = agv.Config(**{**TINY, "total_timesteps": 64 + 128})
-    agv.compare(cfg, ["simple_static"], seeds=seeds, jobs=2)
-    return cfg, {a: type(tmp_path)("runs", f"simple_static__{a}__s1{agv.study_tag(cfg)}")
-                 for a in agv.ALGOS}   # relative, as the study names them
-
-
+@slow   # one_study trains a study
 def test_the_study_refuses_a_folder_that_is_not_its_run_before_training_anything(
-        tmp_path, monkeypatch):
-    cfg, runs = study_folders(tmp_path, monkeypatch)
+        tmp_path, monkeypatch, one_study):
+    cfg, runs = study_folders(tmp_path, monkeypatch, one_study)
     (runs["rnd_ppo"] / "model.pt").write_bytes((runs["ppo"] / "model.pt").read_bytes())
     config = json.loads((runs["rnd_ppo_count"] / "config.json").read_text())
     (runs["rnd_ppo_count"] / "config.json").write_text(json.dumps({**config, "beta": 3.0}))
@@ -2401,16 +2436,19 @@ def test_the_study_refuses_a_folder_that_is_not_its_run_before_training_anything
     assert not list(tmp_path.glob("runs/*__s2*"))   # nothing trained meanwhile
 
 
-def test_a_run_of_before_the_arms_is_never_counted_under_the_paper_s_arm(tmp_path, monkeypatch):
-    cfg, runs = study_folders(tmp_path, monkeypatch)
+@slow   # one_study trains a study
+def test_a_run_of_before_the_arms_is_never_counted_under_the_paper_s_arm(tmp_path, monkeypatch,
+                                                                         one_study):
+    cfg, runs = study_folders(tmp_path, monkeypatch, one_study)
     config = json.loads((runs["rnd_ppo"] / "config.json").read_text())
     (runs["rnd_ppo"] / "config.json").write_text(json.dumps({**config, "episodic_cell": 2.0}))
     assert "episodic_cell 2.0, not 0.0" in agv.run_status(dataclasses.replace(
         agv.for_algo(cfg, "rnd_ppo"), seed=1, out=str(runs["rnd_ppo"])))
 
 
-def test_a_bad_eval_json_is_refused_in_one_line_naming_the_file(tmp_path, monkeypatch):
-    cfg, runs = study_folders(tmp_path, monkeypatch)
+@slow   # one_study trains a study
+def test_a_bad_eval_json_is_refused_in_one_line_naming_the_file(tmp_path, monkeypatch, one_study):
+    cfg, runs = study_folders(tmp_path, monkeypatch, one_study)
     path = runs["ppo"] / "eval.json"
     good = json.loads(path.read_text())
     for bad in ("high", 5.0, -0.1, True):
@@ -2561,10 +2599,11 @@ def test_the_file_imports_and_runs_where_there_is_no_fcntl_and_no_sighup(tmp_pat
     assert rows_of(tmp_path / "r" / "metrics.csv")[-1]["global_step"] == 320
 
 
-def test_a_study_run_resumed_by_hand_stays_the_study_s(tmp_path, monkeypatch):
+@slow   # one_study trains a study
+def test_a_study_run_resumed_by_hand_stays_the_study_s(tmp_path, monkeypatch, one_study):
     # --resume writes the run's real, absolute directory into config.json (and may change the
     # device and threads): the study still counts the run as its own
-    cfg, runs = study_folders(tmp_path, monkeypatch)
+    cfg, runs = study_folders(tmp_path, monkeypatch, one_study)
     path = runs["ppo"] / "config.json"
     config = json.loads(path.read_text())
     path.write_text(json.dumps({**config, "out": str(tmp_path / runs["ppo"]), "torch_threads": 2}))
