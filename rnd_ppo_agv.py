@@ -89,9 +89,9 @@ class Config:
                           "MaxStep, reward and sensors: the paper's; shelves: ours)", COMMON)
     algo: str = _setting("rnd_ppo", "rnd_ppo: the paper's RND-PPO; ppo: the baseline, the same "
                          "loop without r_i (beta 0, f_hat untrained) with one value head (it "
-                         "has one reward), and gamma 0.99 and no std cap (its own best: "
-                         "figures/research.md); rnd_ppo_count: RND-PPO with r_i divided by an "
-                         "episodic count (beyond the paper)", COMMON)
+                         "has one reward), and gamma 0.99 and no std cap (its best in tuning on "
+                         "the simple scenes: figures/research.md); rnd_ppo_count: RND-PPO with "
+                         "r_i divided by an episodic count (beyond the paper)", COMMON)
     seed: int = _setting(1, "seeds torch, numpy and the arena", COMMON)
     total_timesteps: int = _setting(300_000, "training length in decisions, summed over envs "
                                     "(the paper's budget: 1M)", COMMON)
