@@ -2359,10 +2359,11 @@ def run_all(cfgs, jobs):
     stop, begin, unfinished, signals = context.Event(), time.perf_counter(), [], []
     pool = ProcessPoolExecutor(jobs, context, initializer=study_worker,
                                initargs=(stop, os.getpid()))
+    workers = []   # the pool's processes, once the first submit has started them
 
     def stop_all(again=False):   # the first time each run saves after its iteration; again:
         stop.set()               # at once, the last finished iteration saved
-        for process in list(pool._processes.values()):
+        for process in workers:
             with contextlib.suppress(OSError):
                 if os.name == "posix":
                     os.kill(process.pid, signal.SIGTERM if again else signal.SIGINT)
@@ -2372,9 +2373,10 @@ def run_all(cfgs, jobs):
     def on_signal(signum, frame):   # a signal to the study: it stops, and says so
         signals.append(signum)
         stop_all(again=len(signals) > 1)
-    previous = {s: signal.signal(s, on_signal) for s in STOP_SIGNALS}
+    previous, futures = {s: signal.signal(s, on_signal) for s in STOP_SIGNALS}, {}
     try:
         futures = {pool.submit(study_job, cfg, get_scene(cfg.scene)): cfg for cfg in cfgs}
+        workers += pool._processes.values()
         pending, k, deadline = set(futures), 0, math.inf
         while pending:
             finished, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
@@ -2400,14 +2402,23 @@ def run_all(cfgs, jobs):
             if stop.is_set() and deadline == math.inf:
                 deadline = time.perf_counter() + STUDY_GRACE
             if time.perf_counter() > deadline:   # a run that has not saved by now: ended
-                for process in list(pool._processes.values()):
+                for process in workers:
                     process.kill()
                 unfinished += [run_dir(futures[f]) for f in pending]
                 break
     finally:
+        # Every worker ends within the grace, while a signal still reaches on_signal: left to the
+        # exit, a worker that ignored a SIGTERM while saving could keep the study waiting.
+        pool.shutdown(wait=False, cancel_futures=True)
+        saved = all(f.done() for f in futures)   # every run has returned: the workers are idle
+        grace_end = time.perf_counter() + (3.0 if saved else STUDY_GRACE)
+        for process in workers:
+            process.join(max(0.0, grace_end - time.perf_counter()))
+            if process.is_alive():
+                process.kill()
+                process.join()
         for s, h in previous.items():
             signal.signal(s, h)
-        pool.shutdown(wait=not stop.is_set(), cancel_futures=True)
     if signals:
         raise Interrupted("finished runs are kept, and the same command resumes the others",
                           signals[0])
@@ -2932,4 +2943,7 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    code = main()
+    for s in STOP_SIGNALS:   # all is saved: a signal during the exit must not make it -2
+        signal.signal(s, signal.SIG_IGN)
+    raise SystemExit(code)

@@ -2491,6 +2491,29 @@ def test_a_second_signal_to_the_study_ends_it_too(tmp_path):
     assert code == 130 and took < agv.STUDY_GRACE + 5
 
 
+@slow
+def test_a_signal_while_the_interpreter_exits_after_a_saved_stop_changes_nothing(tmp_path):
+    """Once main() has returned all is saved: a Ctrl-C during the exit (here held 3 s open, as
+    joining a study's threads may) neither prints a traceback nor turns 130 into -2."""
+    prelude = ("import sys, time, threading, runpy; threading._register_atexit(time.sleep, 3); "
+               "sys.argv = ['rnd_ppo_agv.py'] + sys.argv[1:]; "
+               f"runpy.run_path({agv.__file__!r}, run_name='__main__')")
+    run = subprocess.Popen([sys.executable, "-c", prelude, "--total-timesteps", "5000000",
+                            "--out", str(tmp_path), "--quiet", *TINY_FLAGS],
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.time() + 60
+    while len(rows_of(tmp_path / "metrics.csv")) < 2 and time.time() < deadline:
+        time.sleep(0.1)
+    run.send_signal(signal.SIGINT)   # the run saves, main() returns 130, the exit begins
+    while not (tmp_path / "curves.png").exists() and time.time() < deadline:
+        time.sleep(0.1)   # the last thing the save writes
+    time.sleep(1.0)
+    run.send_signal(signal.SIGINT)   # within the 3 s of the exit
+    output, _ = run.communicate(timeout=60)
+    assert run.returncode == 130 and "interrupted:" in output
+    assert "Traceback" not in output and "KeyboardInterrupt" not in output, output
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--hidden", "1000000000"], "would need about"),
     (["--rnd-k", "1000000000"], "would need about"),
