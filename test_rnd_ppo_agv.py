@@ -2493,9 +2493,9 @@ def test_a_second_signal_to_the_study_ends_it_too(tmp_path):
 
 @slow
 def test_a_signal_while_the_interpreter_exits_after_a_saved_stop_changes_nothing(tmp_path):
-    """Once main() has returned all is saved: a Ctrl-C during the exit (here held 3 s open, as
+    """Once main() has returned all is saved: a Ctrl-C during the exit (here held 2 s open, as
     joining a study's threads may) neither prints a traceback nor turns 130 into -2."""
-    prelude = ("import sys, time, threading, runpy; threading._register_atexit(time.sleep, 3); "
+    prelude = ("import sys, time, threading, runpy; threading._register_atexit(time.sleep, 2); "
                "sys.argv = ['rnd_ppo_agv.py'] + sys.argv[1:]; "
                f"runpy.run_path({agv.__file__!r}, run_name='__main__')")
     run = subprocess.Popen([sys.executable, "-c", prelude, "--total-timesteps", "5000000",
@@ -2507,8 +2507,8 @@ def test_a_signal_while_the_interpreter_exits_after_a_saved_stop_changes_nothing
     run.send_signal(signal.SIGINT)   # the run saves, main() returns 130, the exit begins
     while not (tmp_path / "curves.png").exists() and time.time() < deadline:
         time.sleep(0.1)   # the last thing the save writes
-    time.sleep(1.0)
-    run.send_signal(signal.SIGINT)   # within the 3 s of the exit
+    time.sleep(0.5)
+    run.send_signal(signal.SIGINT)   # within the 2 s of the exit
     output, _ = run.communicate(timeout=60)
     assert run.returncode == 130 and "interrupted:" in output
     assert "Traceback" not in output and "KeyboardInterrupt" not in output, output
