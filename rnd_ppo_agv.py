@@ -1519,7 +1519,7 @@ class RunFiles:
 
     def __exit__(self, kind, error, traceback):
         """Leaving run()'s loop, whatever happened: the last finished iteration saved, with its
-        curves (signals wait meanwhile), and the directory unlocked."""
+        curves (signals meanwhile are ignored), and the directory unlocked."""
         self.stop["saving"] = True
         if self.lock is not None:   # else nothing of this run was locked: nothing to save
             try:   # the save first: nothing that may fail (printing) comes before it
@@ -1834,7 +1834,7 @@ def lock_exclusively(f):
 def deferred_signals(flag):
     """Inside, a first Ctrl-C, SIGTERM or SIGHUP only sets flag["now"] to its number, so that
     training finishes its iteration and saves; a second one stops the iteration at once (the
-    last finished one is saved). While flag["saving"], signals wait for the save to end."""
+    last finished one is saved). While flag["saving"], a signal is ignored: the save ends."""
     def handler(signum, frame):
         if flag["saving"]:
             return
