@@ -2477,12 +2477,13 @@ def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
             plot_training_trajectories(shown, os.path.join(fig_dir, f"{name}_trajectories.png"))
             plot_novelty_maps(run_dir(by_algo["rnd_ppo"][0]),
                               os.path.join(fig_dir, f"{name}_novelty.png"))
-        random = random_success(scene, decision_period=cfg.decision_period)   # for every arm
+        # the scene's, the same for every arm: how often noise finds a target, and can 4.8 be had
+        random = random_success(scene, decision_period=cfg.decision_period)
+        reach = in_reach(get_scene(scene), cfg.decision_period)
         for algo, ms in metrics.items():
             table.append(dict(scene=scene, algo=algo, solved=[solved_at(m) for m in ms],
                               seeds=seeds, budget=cfg.total_timesteps, random=random,
-                              paper=PAPER_STEPS.get(scene, {}).get(algo),
-                              reach=in_reach(get_scene(scene), cfg.decision_period),
+                              paper=PAPER_STEPS.get(scene, {}).get(algo), reach=reach,
                               final_return=mean_of([m[-1]["return_mean"] for m in ms]),
                               final_len=mean_of([m[-1]["ep_len_mean"] for m in ms]),
                               fell=sum(bool(solved_at(m)) and m[-1]["return_mean"] < FELL_BELOW
