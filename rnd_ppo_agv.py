@@ -13,6 +13,8 @@ Read from the top to the end of train(); each part is the paper's, in its order:
   Algorithm 1     collect (line 5), train_predictor (lines 7-12), ppo_update (lines 17-20) and
                   train(): lines 1-21 of the pseudocode, each block marked "Line k"
 What follows train() serves other purposes, each part pointed to where it is used:
+  Beyond the paper  EpisodicCount, r_i's episodic count (--algo rnd_ppo_count)
+  Speed           numpy_actor, line 5's policy mean in numpy
   Input checks    validate(), the scene checks and the flood fill that finds unreachable targets
   Run files       run(): config.json, metrics.csv, model.pt, resume, signals, the progress line
   Evaluation and figures, the study (--compare), --benchmark, --explain, the command line
@@ -74,6 +76,9 @@ ALGO_LABELS = {"ppo": "PPO", "rnd_ppo": "RND-PPO",
 ALGO_DEFAULTS = {"gamma": {"ppo": 0.99, "rnd_ppo": 0.999, "rnd_ppo_count": 0.999},
                  "std_max": {"ppo": 0.0, "rnd_ppo": 1.0, "rnd_ppo_count": 1.0},
                  "episodic_cell": {"ppo": 0.0, "rnd_ppo": 0.0, "rnd_ppo_count": 2.0}}
+MODES = {"adv_norm": ("off", "minibatch", "ml-agents"), "lr_decay": ("off", "lr", "ml-agents")}
+# What a saved false or true of these meant, before they had modes (run files of older versions)
+OLD_MODES = {name: dict(zip((False, True), modes[:2])) for name, modes in MODES.items()}
 
 
 def _setting(default, help, group=HYPER):
@@ -98,22 +103,23 @@ class Config:
     out: str = _setting("", "run directory", COMMON)
     device: str = _setting("auto", "auto, cpu or cuda", COMMON)
     torch_threads: int = _setting(1, "torch CPU threads (small MLPs run fastest on 1)", COMMON)
-    num_envs: int = _setting(16, "N, arena copies stepped together (not in the paper; "
-                             "ML-Agents' buffer: 10240 decisions per update)")
-    num_steps: int = _setting(64, "T, decisions per env per iteration: T_m holds N x T (not "
-                              "in the paper; ML-Agents' time horizon: 64)")
+    num_envs: int = _setting(16, "arena copies stepped together (not in the paper; "
+                             "ML-Agents' buffer_size: 10240 decisions per update)")
+    num_steps: int = _setting(64, "T, decisions per env per iteration, the paper's N: T_m "
+                              "holds num_envs x T (ML-Agents' time_horizon: 64)")
     alpha: float = _setting(1.0, "alpha, the weight of r_e_hat on line 15 (not in the paper; "
                             "ML-Agents' extrinsic strength: 1)")
     beta: float = _setting(2.0, "beta, the weight of r_i_hat on line 15 (not in the paper; "
-                           "ML-Agents' RND strength: 0.01, on r_i not normalised)")
+                           "ML-Agents' RND strength: 1.0 by default, 0.01 in its PyramidsRND "
+                           "example, on r_i not normalised)")
     n_pre: int = _setting(4, "N_pre, predictor steps per iteration, lines 7-12 (not in the "
-                          "paper; ML-Agents: one on each PPO minibatch)")
+                          "paper; ML-Agents: one on each PPO minibatch, 3 x 10 per update)")
     epochs: int = _setting(3, "E, PPO epochs over T_m per iteration, line 17 (not in the "
                            "paper; ML-Agents' default: 3)")
     batch_size: int = _setting(256, "B, the minibatch of PPO and the predictor (not in the "
-                               "paper; ML-Agents' default: 1024)")
+                               "paper; ML-Agents' default: 1024, a last short one dropped)")
     clip_eps: float = _setting(0.2, "epsilon of Eq. (6) (not in the paper; ML-Agents' "
-                               "default: 0.2)")
+                               "default: 0.2, decayed to 0.1, and it clips the value loss too)")
     gamma: float = _setting(None, "discount of r_e, or of r with one value head (not in the "
                             "paper; ML-Agents' default: 0.99)")
     gamma_i: float = _setting(0.99, "discount of r_i, line 13 and r_i's value head (not in the "
@@ -125,18 +131,20 @@ class Config:
     rnd_lr: float = _setting(1e-3, "Adam step size of the predictor f_hat, line 11 (not in "
                              "the paper; ML-Agents' RND default: 1e-4)")
     ent_coef: float = _setting(0.01, "weight of the entropy bonus on line 19 (not in the paper; "
-                               "ML-Agents' default: 5e-3)")
+                               "ML-Agents' beta: 5e-3, decayed to 1e-5)")
     vf_coef: float = _setting(0.5, "weight of the critic's squared error on line 19 (not in "
-                              "the paper)")
-    max_grad_norm: float = _setting(0.5, "gradient norm clip of each PPO step (not in the paper)")
+                              "the paper; ML-Agents: 0.5, on the clipped value loss)")
+    max_grad_norm: float = _setting(0.5, "gradient norm clip of each PPO step (not in the "
+                                    "paper; ML-Agents clips none: 1e9 for its way)")
     hidden: int = _setting(128, "units per hidden layer of policy and critic (not in the "
                            "paper; ML-Agents' default: 128)")
     layers: int = _setting(2, "hidden layers of policy and critic (not in the paper; "
                            "ML-Agents' default: 2)")
-    rnd_hidden: int = _setting(64, "units per hidden layer of f and f_hat (not in the paper; "
-                               "ML-Agents' RND default: 64)")
+    rnd_hidden: int = _setting(64, "units per hidden layer of f and f_hat, 2 layers (not in the "
+                               "paper; ML-Agents' RND: its network_settings, 128 x 2 by "
+                               "default; PyramidsRND: 64 x 3)")
     rnd_k: int = _setting(64, "k, the output size of f and f_hat, Eq. (3) (not in the paper; "
-                          "ML-Agents' RND default: 64)")
+                          "ML-Agents' RND: the last hidden layer's, 128 by default)")
     decision_period: int = _setting(5, "physics steps of 0.02 s per decision, the action held "
                                     "(not in the paper; ML-Agents' DecisionRequester "
                                     "default: 5)", DIFFER)
@@ -152,10 +160,13 @@ class Config:
                                "0: all (RND's recipe)", DIFFER)
     norm_r_e: bool = _setting(False, "normalise r_e as line 14 does (the paper's); off: r_e as "
                               "Eq. (2) gives it (ML-Agents' way)", DIFFER)
-    adv_norm: bool = _setting(False, "normalise each minibatch's advantages (the PPO "
-                              "implementation details; not in the paper)", RESEARCH)
-    lr_decay: bool = _setting(False, "decay the policy's step size linearly to 0 (not in the "
-                              "paper; ML-Agents' default)", DIFFER)
+    adv_norm: str = _setting("off", "off: the advantages as line 16 gives them (the paper's); "
+                             "minibatch: normalised in each minibatch (the PPO implementation "
+                             "details); ml-agents: two heads' advantages averaged, not summed, "
+                             "then normalised once over T_m (ML-Agents' way)", DIFFER)
+    lr_decay: str = _setting("off", "off: constant (ours); lr: the step size falls linearly to "
+                             "0; ml-agents: also epsilon to 0.1 and the entropy weight to 1e-5, "
+                             "ML-Agents' default schedules", DIFFER)
     episodic_cell: float = _setting(None, "side (m) of the cells of r_i's episodic count: r_i "
                                     "/ sqrt(decisions in the cell this episode); 0: off "
                                     "(rnd_ppo_count: 2)", RESEARCH)
@@ -168,6 +179,9 @@ class Config:
                                "its x, z relative to the AGV's", RESEARCH)
 
     def __post_init__(self):
+        for name, mode in OLD_MODES.items():   # a setting that was on or off before its modes
+            if isinstance(getattr(self, name), bool):
+                setattr(self, name, mode[getattr(self, name)])
         for name, own in ALGO_DEFAULTS.items():
             if getattr(self, name) is None:
                 setattr(self, name, own.get(self.algo, own["rnd_ppo"]))
@@ -662,33 +676,6 @@ class RND(nn.Module):
         return (self.f_hat(x) - (self.f(x) if f_s is None else f_s)).pow(2).sum(-1)
 
 
-class EpisodicCount:
-    """Beyond the paper: r_i's episodic factor (Config.episodic_cell), the count form of NGU's
-    episodic novelty (Badia et al., 2020). Each env counts the decisions its AGV has ended in
-    each square cell of side `cell` in the current episode (a pass through a 2 m cell is a few),
-    and r_i on s_t+1 is divided by the square root of its cell's count so far. RND's novelty is
-    lifelong: a place stays novel for many episodes. Within one episode the count makes the
-    places it has already seen dull, so an episode that has not met its target is paid to go on
-    to new ground. (The policy and V_i do not see the count, as NGU's recurrent agent sees its
-    memory: r_i is no longer a function of s_t+1 alone.)"""
-
-    def __init__(self, num_envs, side, cell):
-        self.k, self.cell, self.half = max(1, math.ceil(side / cell)), cell, side / 2
-        self.visits = np.zeros((num_envs, self.k ** 2), np.int32)
-
-    def factor(self, pos, done):
-        """1 / sqrt(n) for each s_t+1: pos (T, N, 2) its AGV's x and z, done (T, N) its episode
-        ended there; n counts the visits to its cell in its episode, this one included."""
-        ij = np.clip(((pos + self.half) / self.cell).astype(int), 0, self.k - 1)
-        cells, envs, n = ij[..., 0] * self.k + ij[..., 1], np.arange(pos.shape[1]), np.empty(
-            done.shape)
-        for t in range(len(done)):
-            self.visits[envs, cells[t]] += 1
-            n[t] = self.visits[envs, cells[t]]
-            self.visits[done[t]] = 0   # the env's next episode starts with no visits
-        return 1.0 / np.sqrt(n)
-
-
 def gae(r, v, v_next, terminated, done, gamma, lam):
     """Advantages A_t and returns A_t + V(s_t) by generalised advantage estimation.
 
@@ -721,20 +708,20 @@ def bounds_loss(mu):
     return (mu.abs() - 1).clamp(min=0).pow(2).sum(-1).mean()
 
 
-def total_loss(agent, mb, cfg):
-    """Line 19's loss on a minibatch: Eq. (6)'s clipped policy loss, plus the critic's squared
-    error (summed over value heads), minus an entropy bonus, plus the bounds penalty. Returns
-    the loss and its terms."""
+def total_loss(agent, mb, cfg, clip_eps, ent_coef):
+    """Line 19's loss on a minibatch: Eq. (6)'s clipped policy loss (epsilon `clip_eps`), plus
+    the critic's squared error (summed over value heads), minus `ent_coef` times the entropy,
+    plus the bounds penalty. Returns the loss and its terms."""
     pi = agent.pi(mb["s_hat"])
     logp = pi.log_prob(mb["a"]).sum(-1)   # of the 2 independent forces
     adv = mb["adv"]
-    if cfg.adv_norm:
+    if cfg.adv_norm == "minibatch":
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-    policy_loss = ppo_loss(logp, mb["logp"], adv, cfg.clip_eps)
+    policy_loss = ppo_loss(logp, mb["logp"], adv, clip_eps)
     value_loss = 0.5 * (agent.value(mb["s_hat"]) - mb["ret"]).pow(2).sum(-1).mean()
     # the entropy is the same in every state (so is the std): one Normal's, not a batch's
     entropy = torch.distributions.Normal(0.0, agent.std(), validate_args=False).entropy().sum()
-    loss = (policy_loss + cfg.vf_coef * value_loss - cfg.ent_coef * entropy
+    loss = (policy_loss + cfg.vf_coef * value_loss - ent_coef * entropy
             + cfg.bound_coef * bounds_loss(pi.mean))
     return loss, dict(policy_loss=policy_loss, value_loss=value_loss, entropy=entropy, logp=logp)
 
@@ -757,34 +744,47 @@ def total_loss(agent, mb, cfg):
 #   17-20    for E epochs, for each minibatch of B: maximise L(theta) of Eq. (6) with Adam
 #   21     end for
 # Where the defaults differ from the paper's text or, where it is silent, from ML-Agents'
-# defaults (which made its numbers); each with its source and the flag of the paper's way:
+# defaults (which made its numbers); each with its source and the flag of the other way.
+# ML-Agents as read in Unity-Technologies/ml-agents, ml-agents/mlagents/trainers/: settings.py
+# (defaults), ppo/trainer.py (advantages), ppo/optimizer_torch.py (losses, schedules),
+# torch_entities/components/reward_providers/rnd_reward_provider.py, torch_entities/layers.py.
+#   the budget  300k steps, the study 1M (the paper's); its text and axes say "episodes" where
+#               ML-Agents counts decisions, and 0.18M episodes of 280 steps would be 50M
+#               steps: we read steps (--total-timesteps)
+#   line 6      a running normaliser, warmed up by 2,048 random decisions (the RND paper;
+#               --warmup-steps 0 is line 6 as written), clipped to [-5, 5] (no flag); ML-Agents
+#               normalises only with normalize: true, off by default (no flag)
 #   lines 7-12  r_i once on every s_t+1 of T_m, then N_pre steps on minibatches of it: lines
-#               8-9's fresh samples are T_m's (RND's implementations; no flag)
+#               8-9's fresh samples are T_m's (RND's implementations; ML-Agents: a step on each
+#               PPO minibatch, r_i summed over k and never normalised; no flag)
 #   line 13     r_i's return std over about the last 10,240 returns (ours, rounds 4 and 8;
 #               --r-i-window 0: over the whole run, RND's recipe)
 #   line 14     r_e as Eq. (2) gives it (ML-Agents; --norm-r-e)
-#   lines 15-16 a value head per reward, line 15's sum taken over their advantages
-#               (ML-Agents; --value-heads 1); r_e's discount 0.999 (ours, round 8;
-#               ML-Agents: 0.99, --gamma 0.99); GAE lambda 0.95 (ML-Agents; Eq. 4 is
-#               --gae-lambda 1)
+#   lines 15-16 a value head per reward, line 15's sum taken over their advantages (ML-Agents'
+#               heads; --value-heads 1); ML-Agents averages them and normalises them over
+#               T_m (--adv-norm ml-agents); r_e's discount 0.999 (ours, round 8; ML-Agents:
+#               0.99, --gamma 0.99); GAE lambda 0.95 (ML-Agents; Eq. 4 is --gae-lambda 1)
 #   lines 17-20 minibatches of transitions, not episodes (PPO's implementations; no flag);
-#               line 19 adds to Eq. (6) the critic's error (--vf-coef; a critic must learn),
-#               an entropy bonus (ML-Agents; --ent-coef 0) and a penalty on a mean outside
-#               the action box (ours, round 1; --bound-coef 0); each step's gradient norm
-#               clipped to 0.5 (the PPO implementation details; --max-grad-norm 1e9)
+#               line 19 adds to Eq. (6) the critic's error (--vf-coef; ML-Agents clips it
+#               with epsilon: no flag), an entropy bonus (ML-Agents; --ent-coef 0) and a
+#               penalty on a mean outside the action box (ours, round 1; --bound-coef 0);
+#               each step's gradient norm clipped to 0.5 (the PPO implementation details;
+#               ML-Agents clips none: --max-grad-norm 1e9); Eq. (5)'s ratio of the two forces'
+#               joint probability (ML-Agents clips it per force; no flag)
 #   the policy  a std capped at 1 by a clamp, so a std pushed above it stays at 1 (ours,
 #               round 2; --std-max 0); the env clips the sample to [-1, 1] (ML-Agents sends
-#               clamp(a, -3, 3) / 3; no flag); a constant step size (ours, round 9;
-#               ML-Agents decays it: --lr-decay)
-#   sizes       B 256, T_m 16 x 64, entropy 0.01, predictor lr 1e-3, beta 2 on r_i_hat
-#               (ours, rounds 1-2; ML-Agents: 1024, 10240, 5e-3, 1e-4, 0.01 on raw r_i)
-#   the input   a running normaliser warmed up by 2,048 random decisions, clipped to [-5, 5]
-#               (the RND paper; --warmup-steps 0, the clip has no flag)
+#               clamp(a, -3, 3) / 3; no flag); constant step size, epsilon and entropy weight
+#               (ours, round 9; ML-Agents decays all three: --lr-decay ml-agents)
+#   sizes       B 256, T_m 16 x 64, entropy 0.01, predictor lr 1e-3, beta 2 on r_i_hat, f and
+#               f_hat 64 x 2 to k = 64 (ours, rounds 1-2; ML-Agents: 1024, 10240, 5e-3, 1e-4,
+#               strength 1.0 on raw r_i (0.01 in its PyramidsRND example), 128 x 2 to 128;
+#               each its flag); tanh, and Adam's eps 1e-5 for theta (ML-Agents: Swish, and
+#               torch's 1e-8; no flag)
 #   the arena   5 physics steps per decision (ML-Agents' DecisionRequester; the paper gives
 #               none: --decision-period), chosen as at 2 and 1 the PPO baseline fails
 #               simple_static, which the paper's PPO solves; MaxStep counts decisions
 # rnd_ppo_count also divides r_i by the root of this episode's visits to the AGV's cell
-# (EpisodicCount, NGU's count form; README: What RND does, How a run fails).
+# (EpisodicCount after train(), NGU's count form; README: What RND does, How a run fails).
 
 EPISODE_WINDOW = 100      # metrics average the last 100 finished episodes
 SOLVED_RETURN = 4.8       # where the paper's curves end: 5 - (length - 1) / MaxStep, nearly always
@@ -802,51 +802,33 @@ def value_heads(cfg):
     return cfg.value_heads if cfg.algo in RND_ALGOS else 1
 
 
-def learning_rate(cfg, global_step):
-    """Adam's step size for the iteration that starts at global_step (lines 4 and 19)."""
-    return cfg.lr * (1.0 - global_step / cfg.total_timesteps if cfg.lr_decay else 1.0)
-
-
-NUMPY_ACTS = {nn.Tanh: np.tanh, nn.ReLU: lambda x: np.maximum(x, 0.0)}
-
-
-def numpy_actor(actor):
-    """The actor's mean mu(s) as a numpy function of its weights as they are now: line 5 decides
-    for N states at a time, so few that torch's fixed cost per call would be most of the time.
-    It mirrors nn.Linear and the activations in NUMPY_ACTS, and refuses any other layer, so that
-    the env is never driven by another policy than the one whose log-probs PPO takes."""
-    steps = []
-    for layer in actor:
-        if isinstance(layer, nn.Linear):
-            w, b = layer.weight.detach().cpu().numpy().T, layer.bias.detach().cpu().numpy()
-            steps.append(lambda x, w=w, b=b: x @ w + b)
-        elif type(layer) in NUMPY_ACTS:
-            steps.append(NUMPY_ACTS[type(layer)])
-        else:
-            raise TypeError(f"numpy_actor cannot mirror a {type(layer).__name__} layer: add "
-                            "it to NUMPY_ACTS, or decide in torch with agent.pi(s).sample()")
-
-    def mu(x):
-        for step in steps:
-            x = step(x)
-        return x
-    return mu
+def schedule(cfg, global_step):
+    """Line 19's step size, Eq. (6)'s epsilon and the entropy weight for the iteration that
+    starts at global_step. --lr-decay lr: the step size falls linearly to 0; ml-agents: each
+    falls linearly to ML-Agents' floor, 1e-10, 0.1 and 1e-5 (its DecayedValue, read in
+    ml-agents/mlagents/trainers/ppo/optimizer_torch.py)."""
+    left = 1.0 - global_step / cfg.total_timesteps   # of the budget, 1 at the start
+    if cfg.lr_decay != "ml-agents":
+        return cfg.lr * (left if cfg.lr_decay == "lr" else 1.0), cfg.clip_eps, cfg.ent_coef
+    return tuple((x - floor) * left + floor for x, floor in (
+        (cfg.lr, 1e-10), (cfg.clip_eps, 0.1), (cfg.ent_coef, 1e-5)))
 
 
 def collect(arena, agent, obs_norm, obs, rng, T):
-    """Line 5: T decisions of pi_theta in each of the arena's N copies, from `obs`. Returns T_m,
-    a dict of (T, N, ...) arrays, and the observation to go on from.
+    """Line 5: T decisions of pi_theta in each of the arena's num_envs copies, from `obs`.
+    Returns T_m, a dict of (T, num_envs, ...) arrays, and the observation to go on from.
 
     s_hat (s_t) is stored normalised, as the policy saw it: line 6 moves the statistics, and
     Eq. (5)'s ratio must compare the old and new policy on the same input. s_next (s_t+1) is
     stored raw: line 6 learns from it, and lines 7-12 normalise it afterwards."""
-    N, H, device = arena.num_envs, agent.heads, agent.log_std.device
-    s_hat = np.zeros((T, N, OBS_DIM), np.float32)
-    s_next = np.zeros((T, N, OBS_DIM), np.float32)   # the final obs where an episode ended
-    a = np.zeros((T, N, 2), np.float32)
-    r_e, terminated, truncated = np.zeros((T, N)), np.zeros((T, N), bool), np.zeros((T, N), bool)
+    num_envs, H, device = arena.num_envs, agent.heads, agent.log_std.device
+    s_hat = np.zeros((T, num_envs, OBS_DIM), np.float32)
+    s_next = np.zeros((T, num_envs, OBS_DIM), np.float32)   # the final obs where one ended
+    a = np.zeros((T, num_envs, 2), np.float32)
+    r_e, terminated, truncated = (np.zeros((T, num_envs)), np.zeros((T, num_envs), bool),
+                                  np.zeros((T, num_envs), bool))
     episodes = []   # (return, length, reached the target, target spot) of each that ended
-    mean, std = numpy_actor(agent.actor), agent.std().detach().cpu().numpy()
+    mean, std = numpy_actor(agent.actor), agent.std().detach().cpu().numpy()   # (speed)
     for t in range(T):
         s_hat[t] = obs_norm.normalise(obs)
         mu = mean(s_hat[t])
@@ -858,22 +840,28 @@ def collect(arena, agent, obs_norm, obs, rng, T):
                      for i in np.flatnonzero(info["_episode"])]
     done = terminated | truncated
     # log pi(a_t|s_t) and V(s_t) of the policy that acted, for all of T_m in one pass: the
-    # numbers Eq. (5)'s ratio is taken against. V(s_t+1) for line 16: the next V(s_t), V(obs)
-    # after the last decision, and V(final obs) where line 16 bootstraps an ended episode (at
-    # a cut by MaxStep, and with two value heads at every end: r_i's head is non-episodic).
+    # numbers Eq. (5)'s ratio is taken against.
     with torch.inference_mode():
-        s_all = torch.as_tensor(s_hat.reshape(T * N, OBS_DIM), device=device)
+        s_all = torch.as_tensor(s_hat.reshape(T * num_envs, OBS_DIM), device=device)
         pi = agent.pi(s_all)
-        logp = pi.log_prob(torch.as_tensor(a.reshape(T * N, 2), device=device)).sum(-1)
-        v = agent.value(s_all).cpu().numpy().reshape(T, N, H).astype(np.float64)
+        logp = pi.log_prob(torch.as_tensor(a.reshape(T * num_envs, 2), device=device)).sum(-1)
+        v = agent.value(s_all).cpu().numpy().reshape(T, num_envs, H).astype(np.float64)
         v_last = agent.value(torch.as_tensor(obs_norm.normalise(obs), device=device)).cpu().numpy()
-        v_final, ends = np.zeros((T, N, H)), done if H == 2 else truncated
-        if ends.any():
-            v_final[ends] = agent.value(torch.as_tensor(obs_norm.normalise(s_next[ends]),
-                                                        device=device)).cpu().numpy()
-        v_next = np.where(done[..., None], v_final, np.concatenate([v[1:], v_last[None]]))
+        # the values of the final observations that line 16 bootstraps from, in one pass
+        v_final, finals = np.zeros((T, num_envs, H)), done if H == 2 else truncated
+        if finals.any():
+            v_final[finals] = agent.value(torch.as_tensor(obs_norm.normalise(s_next[finals]),
+                                                          device=device)).cpu().numpy()
+        # V(s_t+1) for line 16, three cases. Within an episode, the next state's value: V(s_t)
+        # of the next decision, V(obs) after the last one
+        v_next = np.concatenate([v[1:], v_last[None]])
+        # an episode cut by MaxStep would have gone on: its final observation's value
+        v_next[truncated] = v_final[truncated]
+        # r_i's head (H = 2) at every end, a termination too: r_i's return never ends (gae
+        # drops V_e(s_t+1) where an episode terminated, as r_e's future is 0 there)
+        v_next[terminated, 1:] = v_final[terminated, 1:]
         batch = dict(s_hat=s_hat, s_next=s_next, a=a, r_e=r_e, terminated=terminated,
-                     truncated=truncated, done=done, logp=logp.cpu().numpy().reshape(T, N),
+                     truncated=truncated, done=done, logp=logp.cpu().numpy().reshape(T, num_envs),
                      mu=pi.mean, std=agent.std(), v=v, v_next=v_next, episodes=episodes)
     return batch, obs
 
@@ -897,7 +885,7 @@ def train_predictor(rnd, rnd_opt, s_next_hat, n_pre, batch_size, rng):
     return r_i, losses
 
 
-def ppo_update(agent, opt, data, cfg, rng):
+def ppo_update(agent, opt, data, cfg, rng, clip_eps, ent_coef):
     """Lines 17-20: E epochs over T_m, each shuffled and cut into minibatches of B, an Adam step
     on line 19's loss for each. Returns, per epoch, what each minibatch's step saw: its loss
     terms, its log pi(a|s) and the old one (Eq. (5)'s ratio is their exp difference), detached."""
@@ -910,7 +898,7 @@ def ppo_update(agent, opt, data, cfg, rng):
         steps = []
         for start in range(0, n, cfg.batch_size):
             mb = {k: x[start:start + cfg.batch_size] for k, x in shuffled.items()}
-            loss, terms = total_loss(agent, mb, cfg)
+            loss, terms = total_loss(agent, mb, cfg, clip_eps, ent_coef)
             opt.zero_grad()
             loss.backward()
             nn.utils.clip_grad_norm_(agent.parameters(), cfg.max_grad_norm, foreach=True)
@@ -921,70 +909,79 @@ def ppo_update(agent, opt, data, cfg, rng):
 
 
 def train(cfg, start=None):
-    """Algorithm 1: trains cfg.algo on cfg.scene, and yields a record of each iteration (the
+    """Algorithm 1: trains cfg.algo on cfg.scene, and yields a record of each iteration m (the
     values its lines produced, and `state`, what a checkpoint holds). `start` is a checkpoint
-    to go on from. It writes and checks nothing: run() validates cfg first and keeps the
-    records in files.
+    to go on from. It writes nothing, and it checks only the scene: AGVArena refuses a layout
+    that makes no sense and warns if 4.8 is out of its reach. run() validates cfg first and
+    keeps the records in files.
 
         for record in train(Config(total_timesteps=20_000)):
-            print(record["global_step"], record["r_i"].mean())
+            print(record["m"], record["global_step"], record["r_i"].mean())
     """
     torch.set_num_threads(min(cfg.torch_threads, os.cpu_count() or 1))
     device = torch.device("cuda" if cfg.device == "cuda" or (
         cfg.device == "auto" and torch.cuda.is_available()) else "cpu")
     rnd_on = cfg.algo in RND_ALGOS
     beta = cfg.beta if rnd_on else 0.0   # the PPO baseline: no intrinsic reward
-    T, N, H, gamma = cfg.num_steps, cfg.num_envs, value_heads(cfg), cfg.gamma
+    T, num_envs, H, gamma = cfg.num_steps, cfg.num_envs, value_heads(cfg), cfg.gamma
     rng = np.random.default_rng(cfg.seed)   # actions' noise and minibatches
-    arena = AGVArena(scene_from_dict(start["scene"]) if start else cfg.scene, N, seed=cfg.seed,
-                     target_obs=cfg.target_obs, decision_period=cfg.decision_period)
+    arena = AGVArena(scene_from_dict(start["scene"]) if start else cfg.scene, num_envs,
+                     seed=cfg.seed, target_obs=cfg.target_obs,
+                     decision_period=cfg.decision_period)
     obs, _ = arena.reset()
 
-    # Lines 1-3: cfg holds the inputs; initialise theta (policy and critic), phi (f, fixed)
-    # and phi_hat (f_hat)
+    # Lines 1-3: cfg holds the inputs; M, the iterations, follows from the budget, after the
+    # warm-up's random decisions (counted as steps). Initialise theta (policy and critic), phi
+    # (f, fixed) and phi_hat (f_hat)
+    warmup = math.ceil(cfg.warmup_steps / num_envs) * num_envs
+    M = math.ceil((cfg.total_timesteps - warmup) / (num_envs * T))
     agent, rnd = make_networks(cfg, device)
     # line 19's and line 11's Adam; fused: one kernel for all the parameters, on a CPU too
     opt = torch.optim.Adam(agent.parameters(), lr=cfg.lr, eps=1e-5, fused=True)
     rnd_opt = torch.optim.Adam(rnd.f_hat.parameters(), lr=cfg.rnd_lr, fused=True)
     obs_norm = RunningMeanStd(OBS_DIM)
-    r_e_norm = RewardNormaliser(N, gamma)
-    r_i_norm = RewardNormaliser(N, cfg.gamma_i, cfg.r_i_window or math.inf)
+    r_e_norm = RewardNormaliser(num_envs, gamma)
+    r_i_norm = RewardNormaliser(num_envs, cfg.gamma_i, cfg.r_i_window or math.inf)
     # (ours) r_i's episodic count: not in checkpoints, as a resumed run starts new episodes
-    episodic = (EpisodicCount(N, arena.scene.side, cfg.episodic_cell)
+    episodic = (EpisodicCount(num_envs, arena.scene.side, cfg.episodic_cell)
                 if rnd_on and cfg.episodic_cell else None)
     state = dict(agent=agent, rnd=rnd, opt=opt, rnd_opt=rnd_opt, obs_norm=obs_norm,
                  r_e_norm=r_e_norm, r_i_norm=r_i_norm, rng=rng, arena=arena)
     if start:   # go on where a checkpoint stopped (run() has checked that it fits)
         global_step = restore(state, start)
     else:   # warm the observation statistics up with a random policy (RND's recipe)
-        global_step = math.ceil(cfg.warmup_steps / N) * N   # counted as steps
-        for _ in range(global_step // N):
-            obs_norm.update(arena.step(rng.uniform(-1, 1, (N, 2)))[0])
+        global_step = warmup
+        for _ in range(warmup // num_envs):
+            obs_norm.update(arena.step(rng.uniform(-1, 1, (num_envs, 2)))[0])
         obs, _ = arena.reset()
 
-    # Line 4: for m = 1 to M, M = (total_timesteps - warm-up) / (num_envs x num_steps)
-    while global_step < cfg.total_timesteps:
-        lr = opt.param_groups[0]["lr"] = learning_rate(cfg, global_step)
+    # Line 4: for m = 1 to M; a resumed run goes on after the iterations it has done, those
+    # that the steps still to go leave out
+    done = M - math.ceil((cfg.total_timesteps - global_step) / (num_envs * T))
+    for m in range(done + 1, M + 1):
+        lr, clip_eps, ent_coef = schedule(cfg, global_step)   # constant, or --lr-decay's
+        opt.param_groups[0]["lr"] = lr
         # Line 5: collect T_m = {s_t, s_t+1, a_t, r_e_t} by running pi_theta for T decisions
         batch, obs = collect(arena, agent, obs_norm, obs, rng, T)
         # Line 6: update the observation normalisation parameters with T_m
         obs_norm.update(batch["s_next"])
         # Lines 7-12: intrinsic reward r_i of Eq. (3) on s_t+1, and N_pre Adam steps of f_hat
-        r_i, rnd_losses, episodic_factor = np.zeros((T, N)), [], np.ones((T, N))
+        r_i, rnd_losses, r_i_counted, episodic_factor = np.zeros((T, num_envs)), [], None, None
         if rnd_on:
-            s_next_hat = obs_norm.normalise(batch["s_next"].reshape(T * N, OBS_DIM))
+            s_next_hat = obs_norm.normalise(batch["s_next"].reshape(T * num_envs, OBS_DIM))
             r_i, rnd_losses = train_predictor(rnd, rnd_opt, torch.as_tensor(
                 s_next_hat, device=device), cfg.n_pre, cfg.batch_size, rng)
-            r_i = r_i.reshape(T, N).cpu().numpy()
-            if episodic:   # ours: a place seen again in this episode is less novel
-                episodic_factor = episodic.factor(batch["s_next"][..., [0, 2]], batch["done"])
-                r_i = r_i * episodic_factor
-        # Lines 13-14: normalise r_i by the running std of its discounted return; r_e too
-        # with --norm-r-e, as the paper writes it (off: figures/research.md, How a run fails)
-        r_i_hat, r_e_hat = r_i, batch["r_e"]
+            r_i = r_i.reshape(T, num_envs).cpu().numpy()
+        if episodic:   # ours: r_i / sqrt(n), n this episode's decisions in the AGV's cell
+            episodic_factor = episodic.factor(batch["s_next"][..., [0, 2]], batch["done"])
+            r_i_counted = r_i * episodic_factor
+        # Lines 13-14: normalise r_i (counted, with the count) by the running std of its
+        # discounted return; r_e too with --norm-r-e, as the paper writes it (off:
+        # figures/research.md, How a run fails)
+        r_i_hat, r_e_hat = r_i if r_i_counted is None else r_i_counted, batch["r_e"]
         if rnd_on:
-            r_i_norm.update(r_i)
-            r_i_hat = r_i_norm.normalise(r_i)
+            r_i_norm.update(r_i_hat)
+            r_i_hat = r_i_norm.normalise(r_i_hat)
         if cfg.norm_r_e:
             r_e_norm.update(r_e_hat)
             r_e_hat = r_e_norm.normalise(r_e_hat)
@@ -1006,15 +1003,82 @@ def train(cfg, start=None):
             adv_i, ret_i = gae(beta * r_i_hat, v[..., 1], v_next[..., 1], np.zeros_like(done),
                                done, cfg.gamma_i, cfg.gae_lambda)
             adv, ret = adv_e + adv_i, np.stack([ret_e, ret_i], axis=-1)   # line 15, summed
+            if cfg.adv_norm == "ml-agents":   # its ppo/trainer.py: the heads' mean
+                adv = adv / 2
+        if cfg.adv_norm == "ml-agents":   # normalised over all of T_m, once (its _update_policy)
+            adv = (adv - adv.mean()) / (adv.std() + 1e-10)
         # Lines 17-20: E epochs of minibatches of B, maximising Eq. (6) with Adam
-        data = {k: torch.as_tensor(x.reshape(T * N, *x.shape[2:]), dtype=torch.float32,
+        data = {k: torch.as_tensor(x.reshape(T * num_envs, *x.shape[2:]), dtype=torch.float32,
                                    device=device) for k, x in dict(
             s_hat=batch["s_hat"], a=batch["a"], logp=batch["logp"], adv=adv, ret=ret).items()}
-        updates = ppo_update(agent, opt, data, cfg, rng)
-        global_step += T * N
-        yield dict(batch, global_step=global_step, lr=lr, state=state, r_i=r_i,
-                   episodic_factor=episodic_factor, rnd_losses=rnd_losses, r_i_hat=r_i_hat,
-                   r_e_hat=r_e_hat, r=r, adv=adv, ret=ret, updates=updates)
+        updates = ppo_update(agent, opt, data, cfg, rng, clip_eps, ent_coef)
+        global_step += T * num_envs
+        yield dict(batch, m=m, M=M, global_step=global_step, lr=lr, state=state, r_i=r_i,
+                   r_i_counted=r_i_counted, episodic_factor=episodic_factor, rnd_losses=rnd_losses,
+                   r_i_hat=r_i_hat, r_e_hat=r_e_hat, r=r, adv=adv, ret=ret, updates=updates)
+
+
+# =============================================================================================
+# Beyond the paper: r_i's episodic count (--algo rnd_ppo_count; train(), lines 7-12)
+# =============================================================================================
+
+class EpisodicCount:
+    """Beyond the paper: r_i's episodic factor (Config.episodic_cell), the count form of NGU's
+    episodic novelty (Badia et al., 2020). Each env counts the decisions its AGV has ended in
+    each square cell of side `cell` in the current episode (a pass through a 2 m cell is a few),
+    and r_i on s_t+1 is divided by the square root of its cell's count so far. RND's novelty is
+    lifelong: a place stays novel for many episodes. Within one episode the count makes the
+    places it has already seen dull, so an episode that has not met its target is paid to go on
+    to new ground. (The policy and V_i do not see the count, as NGU's recurrent agent sees its
+    memory: r_i is no longer a function of s_t+1 alone.)"""
+
+    def __init__(self, num_envs, side, cell):
+        self.k, self.cell, self.half = max(1, math.ceil(side / cell)), cell, side / 2
+        self.visits = np.zeros((num_envs, self.k ** 2), np.int32)
+
+    def factor(self, pos, done):
+        """1 / sqrt(n) for each s_t+1: pos (T, N, 2) its AGV's x and z, done (T, N) its episode
+        ended there; n counts the visits to its cell in its episode, this one included."""
+        ij = np.clip(((pos + self.half) / self.cell).astype(int), 0, self.k - 1)
+        cells, envs, n = ij[..., 0] * self.k + ij[..., 1], np.arange(pos.shape[1]), np.empty(
+            done.shape)
+        for t in range(len(done)):
+            self.visits[envs, cells[t]] += 1
+            n[t] = self.visits[envs, cells[t]]
+            self.visits[done[t]] = 0   # the env's next episode starts with no visits
+        return 1.0 / np.sqrt(n)
+
+
+# =============================================================================================
+# Speed: line 5's policy mean in numpy (collect), the same policy as the torch actor's
+# =============================================================================================
+
+NUMPY_ACTS = {nn.Tanh: np.tanh, nn.ReLU: lambda x: np.maximum(x, 0.0)}
+
+
+def numpy_actor(actor):
+    """The actor's mean mu(s) as a numpy function of its weights as they are now: line 5 decides
+    for num_envs states at a time, so few that torch's fixed cost per call would be most of the
+    time. It is the same policy: the same weights and the same layers, float32 throughout, so
+    mu differs from torch's only in the last bits of a float's rounding. It mirrors nn.Linear
+    and the activations in NUMPY_ACTS, and refuses any other layer, so that the env is never
+    driven by another policy than the one whose log-probs PPO takes."""
+    steps = []
+    for layer in actor:
+        if isinstance(layer, nn.Linear):
+            w, b = layer.weight.detach().cpu().numpy().T, layer.bias.detach().cpu().numpy()
+            steps.append(lambda x, w=w, b=b: x @ w + b)
+        elif type(layer) in NUMPY_ACTS:
+            steps.append(NUMPY_ACTS[type(layer)])
+        else:
+            raise TypeError(f"numpy_actor cannot mirror a {type(layer).__name__} layer: add "
+                            "it to NUMPY_ACTS, or decide in torch with agent.pi(s).sample()")
+
+    def mu(x):
+        for step in steps:
+            x = step(x)
+        return x
+    return mu
 
 
 # =============================================================================================
@@ -1052,7 +1116,7 @@ def bytes_needed(cfg):
 
 
 CHOICES = dict(algo=ALGOS, value_heads=(1, 2), rnd_input=tuple(RND_INPUTS),
-               device=("auto", "cpu", "cuda"), target_obs=TARGET_OBS)
+               device=("auto", "cpu", "cuda"), target_obs=TARGET_OBS, **MODES)
 
 
 def validate(cfg, scene=None):
@@ -1098,8 +1162,12 @@ def validate(cfg, scene=None):
                         "be at least 0.1 m (for the paper's RND-PPO, --algo rnd_ppo)")
     if 0 < cfg.episodic_cell < 0.1:   # a count per cell per env: 0.1 m in 40 m is 160,000
         problems.append(f"episodic_cell must be 0 (off) or at least 0.1 m, got {cfg.episodic_cell}")
-    if cfg.adv_norm and cfg.batch_size < 2:
-        problems.append("adv_norm divides by a minibatch's std: batch_size must be at least 2")
+    if cfg.adv_norm == "minibatch" and min(cfg.batch_size, cfg.num_envs * cfg.num_steps %
+                                           cfg.batch_size or 2) < 2:
+        problems.append(f"adv_norm minibatch divides by each minibatch's std, which a "
+                        f"minibatch of one has not: batch_size {cfg.batch_size} cuts T_m's "
+                        f"{cfg.num_envs * cfg.num_steps:,} decisions into such a one; give "
+                        "another batch_size")
     if cfg.batch_size > cfg.num_envs * cfg.num_steps:
         problems.append(f"batch_size {cfg.batch_size} is larger than the rollout T_m "
                         f"(num_envs x num_steps = {cfg.num_envs * cfg.num_steps})")
@@ -1192,15 +1260,19 @@ def in_reach(scene, period=DECISION_PERIOD):   # can a policy's mean route retur
 
 
 def route_table(period=DECISION_PERIOD):
-    """The README's table of each scene's shortest routes beside what a return of 4.8 allows."""
-    lines = [f"| scene | MaxStep | {SOLVED_RETURN} allows episodes of at most | shortest route "
-             f"per target, at {period} physics steps per decision | {SOLVED_RETURN} |",
-             "| --- " * 5 + "|"]
-    for scene in SCENES.values():
-        routes = route_decisions(scene, period)
-        lines.append(f"| {scene.name} | {scene.max_steps} | {solved_limit(scene)} decisions | "
-                     f"{', '.join(map(str, routes))} decisions | "
-                     f"{'in reach' if in_reach(scene, period) else 'out of reach'} |")
+    """The README's table of the scenes: start, targets and MaxStep, and each target's shortest
+    route at `period` beside the longest episode that still returns 4.8."""
+    where = lambda points: ", ".join(f"({x:g}, {z:g})" for x, z in points)
+    lines = [f"| scene | side (m) | start | target spot(s) | MaxStep | {SOLVED_RETURN} allows "
+             f"episodes of at most | shortest route per target, at {period} physics steps per "
+             "decision |", "| --- " * 7 + "|"]
+    for k, scene in enumerate(SCENES.values()):
+        unit = " decisions" * (k == 0)   # said once, in the first row
+        routes = ", ".join(map(str, route_decisions(scene, period))) + unit
+        lines.append(f"| {scene.name}{' (ours)' * (scene.name not in PAPER_STEPS)} | "
+                     f"{scene.side:g} | {where([scene.start])} | {where(scene.targets)} | "
+                     f"{scene.max_steps} | {solved_limit(scene)}{unit} | {routes}"
+                     f"{'' if in_reach(scene, period) else f': {SOLVED_RETURN} out of reach'} |")
     return "\n".join(lines)
 
 
@@ -1322,7 +1394,8 @@ def metrics_of(record, cfg):
         log_ratio = step["logp"] - step["logp_old"]
         kls.append(((log_ratio.exp() - 1) - log_ratio).mean().item())
     return dict(
-        r_i_mean=float(record["r_i"].mean()), policy_loss=last["policy_loss"].item(),
+        r_i_mean=float((record["r_i"] if record["r_i_counted"] is None else
+                        record["r_i_counted"]).mean()), policy_loss=last["policy_loss"].item(),
         value_loss=last["value_loss"].item(), rnd_loss=record["rnd_losses"][-1].item()
         if record["rnd_losses"] else math.nan, entropy=last["entropy"].item(),
         approx_kl=float(np.mean(kls)), lr=record["lr"],
@@ -1450,8 +1523,8 @@ class RunFiles:
         if not self.quiet:
             say(f"changing the run's length from {old_total:,} to {self.cfg.total_timesteps:,}"
                 " steps: the old snapshots are now model_step<step>.pt" + (
-                    f"; the learning rate is {learning_rate(self.cfg, self.step0):.3g} now"
-                    if self.cfg.lr_decay else ""))
+                    f"; the learning rate is {schedule(self.cfg, self.step0)[0]:.3g} now"
+                    if self.cfg.lr_decay != "off" else ""))
 
     def log(self, record):
         """One iteration done: a metrics row, a progress line, checkpoints when due."""
@@ -1666,6 +1739,11 @@ def write_atomic(path, write):
 # Settings that came after the first model.pt files, with the value that reproduces a run from
 # before them: a saved config without one resumes and evaluates as it trained.
 SINCE = {"episodic_cell": 0.0, "decision_period": 5}
+
+
+def as_today(saved):   # a saved config as this version reads it: SINCE, and OLD_MODES' modes
+    return {**SINCE, **saved, **{k: OLD_MODES[k][v] for k, v in saved.items()
+                                 if k in OLD_MODES and isinstance(v, bool)}}
 CHECKPOINT_KEYS = dict(config=dict, scene=dict, global_step=int, wall_s=(int, float),
                        episodes=list, rng=dict, arena_rng=dict, torch_rng=torch.Tensor,
                        **dict.fromkeys(PARTS, dict))
@@ -1692,7 +1770,7 @@ def load_checkpoint(path, device="cpu", fit=False):
     if unknown:
         raise RunError(f"{path} has settings this program does not know: "
                        f"{', '.join(sorted(unknown))}")
-    ckpt["config"] = {**SINCE, **ckpt["config"]}
+    ckpt["config"] = as_today(ckpt["config"])
     try:   # the device it trained on need not be this machine's: run() takes its own
         cfg = validate(Config(**{**ckpt["config"], "device": "auto"}),
                        scene_from_dict(ckpt["scene"]))
@@ -1789,8 +1867,8 @@ def read_json(path):
     return data
 
 
-def read_config(path):   # a run's config.json, a setting it predates filled in as SINCE says
-    return {**SINCE, **read_json(path)}
+def read_config(path):   # a run's config.json, as this version reads it (as_today)
+    return as_today(read_json(path))
 
 
 def solved_at(rows, threshold=SOLVED_RETURN):
@@ -2222,12 +2300,14 @@ def plot_training_trajectories(outs, path, episodes=6):
 # =============================================================================================
 
 COLOURS = {"ppo": "tab:orange", "rnd_ppo": "tab:blue", "rnd_ppo_count": "tab:green"}
-# Section IV: steps at which each single run of the paper first reached a return of about 4.8
+# Section IV: steps at which the paper's figures first reach a return of about 4.8 (its text
+# does not say how many runs a curve is)
 # (None: PPO never did within 1M steps in complex_dynamic).
 PAPER_STEPS = {"simple_static": {"rnd_ppo": 0.18e6, "ppo": 0.39e6},
                "simple_dynamic": {"rnd_ppo": 0.18e6, "ppo": 0.52e6},
                "complex_static": {"rnd_ppo": 0.20e6, "ppo": 0.34e6},
                "complex_dynamic": {"rnd_ppo": 0.24e6, "ppo": None}}
+PAPER_RETURN = {"complex_static": 4.85}   # where the paper's step is at another return than 4.8
 STUDY_STEPS = 1_000_000   # the paper's budget per run
 STUDY_SEEDS = 5           # the README's study: seeds 1-5
 FELL_BELOW = 4.5          # a run that reached SOLVED_RETURN and ended below this fell back
@@ -2523,7 +2603,7 @@ def results_markdown(table):
     that never got there as later than any (so it is "-" once half the seeds failed); the
     intervals say what so few seeds can tell apart."""
     lines = [f"| scene | algo | seeds at {SOLVED_RETURN} (95 % interval) | median step to it (95 % "
-             f"interval) | paper (one run) | fell below {FELL_BELOW} | final return | final "
+             f"interval) | the paper's figure | fell below {FELL_BELOW} | final return | final "
              "length | deterministic success | random success |", "| --- " * 10 + "|"]
     for r in table:
         mega = lambda x: f"{x / 1e6:.2f}M" if math.isfinite(x) else f">{r['budget'] / 1e6:g}M"
@@ -2534,6 +2614,8 @@ def results_markdown(table):
             f"- (none within {r['budget'] / 1e6:g}M)"
         paper = f"{r['paper'] / 1e6:.2f}M" if r.get("paper") else "not within 1M" if \
             r["algo"] in PAPER_STEPS.get(r["scene"], {}) else "not in the paper"
+        if r.get("paper") and r["scene"] in PAPER_RETURN:
+            paper += f", at {PAPER_RETURN[r['scene']]}"
         final = ["-" if math.isnan(r[k]) else f"{r[k]:.{d}f}" for k, d in (("final_return", 2),
                                                                            ("final_len", 0))]
         algo = r["algo"] + (" (beyond the paper)" if "beyond" in ALGO_LABELS[r["algo"]] else "")
@@ -2670,7 +2752,8 @@ def explain_lines(record, cfg, total):
     agent, rnd, obs_norm = state["agent"], state["rnd"], state["obs_norm"]
     size = lambda net: f"{sum(p.numel() for p in net.parameters()):,} parameters"
     std = np.sqrt(obs_norm.var)
-    rnd_on, T, N = cfg.algo in RND_ALGOS, cfg.num_steps, cfg.num_envs
+    rnd_on, T, num_envs = cfg.algo in RND_ALGOS, cfg.num_steps, cfg.num_envs
+    warmup = math.ceil(cfg.warmup_steps / num_envs) * num_envs
     a, r_e, v = record["a"], record["r_e"], record["v"]
     yield "Lines 1-3", "the inputs (Config); initialise the policy and critic theta, RND's " \
         "target phi and predictor phi_hat", [
@@ -2680,13 +2763,13 @@ def explain_lines(record, cfg, total):
             f"       critic {size(agent.critic)}, {H} value head" + "s" * (H > 1),
             f"phi (f, fixed) and phi_hat (f_hat, trained): {size(rnd.f)} each"]
     yield "warm-up", "before line 4, random decisions set the observation statistics (RND's " \
-        "recipe)", [f"{math.ceil(cfg.warmup_steps / N) * N:,} decisions, so that the first "
-                       "s_t of line 5 is normalised too"]
+        "recipe)", [f"{warmup:,} decisions, so that the first s_t of line 5 is normalised too"]
     yield "Line 4", "for m = 1 to M", [
-        f"M = ({total:,} steps - {cfg.warmup_steps:,} of warm-up) / (N = {N} envs x T = {T} "
-        f"decisions) = {math.ceil((total - cfg.warmup_steps) / (N * T)):,}; here M = 1"]
+        f"M = ({total:,} steps - {warmup:,} of warm-up) / ({num_envs} envs x T = {T} "
+        f"decisions) = {math.ceil((total - warmup) / (num_envs * T)):,}; here m = {record['m']}, "
+        "the first"]
     yield "Line 5", "collect T_m = {s_t, s_t+1, a_t, r_e_t} by running pi_theta", [
-        f"T_m, (T, N, ...): s_t {record['s_hat'].shape}, s_t+1 {record['s_next'].shape}, "
+        f"T_m, (T, num_envs, ...): s_t {record['s_hat'].shape}, s_t+1 {record['s_next'].shape}, "
         f"a_t {a.shape}, r_e {r_e.shape}",
         f"a_t: {stats(a)}; {np.mean(np.abs(a) > 1):.0%} outside [-1, 1] (the env clips)",
         f"r_e: {np.sum(r_e < 0):,} x {r_e.min():.4g} (Eq. 2's step penalty), "
@@ -2699,14 +2782,13 @@ def explain_lines(record, cfg, total):
     if rnd_on:
         with torch.inference_mode():
             after = rnd.r_i(torch.as_tensor(obs_norm.normalise(record["s_next"]))).numpy()
-        text = [f"r_i, Eq. (3), on s_t+1:             "
-                f"{stats(record['r_i'] / record['episodic_factor'])}",
+        text = [f"r_i, Eq. (3), on s_t+1:             {stats(record['r_i'])}",
                 f"after N_pre = {cfg.n_pre} Adam steps of f_hat: {stats(after)}"]
-        if cfg.episodic_cell:
+        if record["r_i_counted"] is not None:
             text += [f"(the count, beyond the paper) r_i divided by the root of this "
                      f"episode's visits to the AGV's {cfg.episodic_cell:g} m cell:",
                      f"  1 / sqrt(visits) {stats(record['episodic_factor'])}",
-                     f"  r_i then {stats(record['r_i'])}"]
+                     f"  r_i_counted {stats(record['r_i_counted'])}"]
     else:
         text = ["PPO: no intrinsic reward, the predictor is not trained (r_i = 0)"]
     yield "Lines 7-12", "for N_pre steps: r_i = ||f_hat(s_t+1) - f(s_t+1)||^2 (Eq. 3), and " \
@@ -2723,17 +2805,19 @@ def explain_lines(record, cfg, total):
     else:
         text = ["with two value heads the sum is taken over the advantages (line 16):",
                 f"  A_t = A_e of {cfg.alpha:g} r_e_hat (value head V_e) + A_i of {beta:g} "
-                "r_i_hat (value head V_i)"]
+                "r_i_hat (value head V_i)" + (", halved (--adv-norm ml-agents: their mean)"
+                                              if cfg.adv_norm == "ml-agents" else "")]
     yield "Line 15", "total reward r = alpha r_e_hat + beta r_i_hat", text
     ret, heads = record["ret"], []
     if H == 2:
         heads = [f"  A_e (gamma {cfg.gamma:g}, ends with the episode): "
                  f"{stats(ret[..., 0] - v[..., 0])}",
-                 f"  A_i (gamma_i {cfg.gamma_i:g}, runs on past episode ends): "
+                 f"  A_i (gamma_i {cfg.gamma_i:g}, bootstrapped at every end): "
                  f"{stats(ret[..., 1] - v[..., 1])}"]
     ev = explained_variance(ret.sum(-1), v.sum(-1))
     yield "Line 16", "advantages A_t with the value V (GAE)", [
-        f"advantages A_t: {stats(record['adv'])}"] + heads + [
+        f"advantages A_t{', normalised over T_m' * (cfg.adv_norm == 'ml-agents')}: "
+        f"{stats(record['adv'])}"] + heads + [
         f"returns A_t + V(s_t): {stats(ret.sum(-1))}",
         f"V(s_t) explains {ev:.0%} of the returns' variance (100 %: it predicts them; 0: no "
         "better than their mean)"]
@@ -2758,7 +2842,7 @@ def explain(cfg):
     cfg = validate(dataclasses.replace(cfg, total_timesteps=math.ceil(
         cfg.warmup_steps / cfg.num_envs) * cfg.num_envs + cfg.num_envs * cfg.num_steps))
     say(f"Algorithm 1, one iteration: {cfg.scene}, {cfg.algo}, seed {cfg.seed}, "
-        f"T = {cfg.num_steps} decisions x N = {cfg.num_envs} envs")
+        f"T = {cfg.num_steps} decisions x {cfg.num_envs} envs")
     for head, words, text in explain_lines(next(train(cfg)), cfg, total):
         say(f"\n{head}: {words}")
         for line in text:
@@ -2801,6 +2885,8 @@ def flag_options(field):
     default = ", ".join(f"{a} {v:g}" for a, v in own.items()) if own else default
     kind = {"action": argparse.BooleanOptionalAction} if field_type(field) is bool else \
         {"type": finite_float if field_type(field) is float else field_type(field)}
+    if field.name in MODES:   # --adv-norm alone: its first mode on, as when it was on or off
+        kind.update(nargs="?", const=MODES[field.name][1], metavar="|".join(MODES[field.name]))
     return dict(dest=field.name, default=argparse.SUPPRESS,
                 help=f"{field.metadata['help']} (default: {default})", **kind)
 

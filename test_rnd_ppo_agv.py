@@ -615,7 +615,7 @@ def test_line_19_s_loss_is_policy_plus_value_minus_entropy_plus_bounds_term_by_t
     mb = dict(s_hat=torch.randn(6, agv.OBS_DIM, generator=g), a=torch.randn(6, 2, generator=g),
               logp=torch.randn(6, generator=g) - 3, adv=torch.randn(6, generator=g),
               ret=torch.randn(6, 2, generator=g))
-    loss, terms = agv.total_loss(agent, mb, cfg)
+    loss, terms = agv.total_loss(agent, mb, cfg, cfg.clip_eps, cfg.ent_coef)
     with torch.no_grad():
         mu, std = agent.actor(mb["s_hat"]), agent.std()
         # the Gaussian's log-density and entropy written out (the code takes torch's Normal)
@@ -964,8 +964,9 @@ def test_each_algorithm_gets_its_own_std_cap_unless_one_is_given():
         agv.validate(agv.Config(std_max=-0.5))
 
 
-@pytest.mark.parametrize("adv_norm", [False, True])
-def test_advantages_reach_eq6_raw_or_normalised_per_minibatch(adv_norm, tmp_path, monkeypatch):
+@pytest.mark.parametrize("adv_norm", ["off", "minibatch", "ml-agents"])
+def test_advantages_reach_eq6_raw_per_minibatch_or_averaged_and_normalised_over_t_m(
+        adv_norm, tmp_path, monkeypatch):
     seen, made = [], []
     real_gae, real_loss = agv.gae, agv.ppo_loss
     monkeypatch.setattr(agv, "gae", lambda *a: made.append(real_gae(*a)) or made[-1])
@@ -974,12 +975,18 @@ def test_advantages_reach_eq6_raw_or_normalised_per_minibatch(adv_norm, tmp_path
     cfg = tiny_config(tmp_path, adv_norm=adv_norm, total_timesteps=64 + 128)
     agv.run(cfg, quiet=True)
     per_epoch = len(seen) // cfg.epochs
-    if adv_norm:
-        for adv in seen:
-            assert abs(adv.mean().item()) < 1e-5 and adv.std().item() == pytest.approx(1, 1e-4)
-    else:   # each epoch passes every advantage of GAE once, as it is (r_e's plus r_i's)
-        epoch = torch.cat(seen[:per_epoch]).sort().values
-        adv = sum(advantages for advantages, _ in made)
+    epoch = torch.cat(seen[:per_epoch]).sort().values   # each epoch passes every one once
+    adv = sum(advantages for advantages, _ in made)     # GAE's, r_e's plus r_i's
+    if adv_norm == "minibatch":
+        for minibatch in seen:
+            assert abs(minibatch.mean().item()) < 1e-5
+            assert minibatch.std().item() == pytest.approx(1, 1e-4)
+    elif adv_norm == "ml-agents":   # the two heads' mean, normalised once over all of T_m
+        mean = adv / 2
+        by_hand = (mean - mean.mean()) / (mean.std() + 1e-10)
+        np.testing.assert_allclose(epoch, np.sort(by_hand.ravel()), rtol=1e-5, atol=1e-6)
+        assert seen[0].std().item() != pytest.approx(1, abs=1e-3)   # not per minibatch
+    else:   # as GAE gives them
         np.testing.assert_allclose(epoch, np.sort(adv.ravel()), rtol=1e-5, atol=1e-7)
 
 
@@ -998,6 +1005,18 @@ def test_a_late_goal_reward_is_blown_up_by_line_14_s_normaliser_so_r_e_stays_raw
     assert not agv.Config.norm_r_e   # so by default line 15 gets r_e as Eq. (2) gives it (next)
 
 
+def test_line_4_counts_m_to_m_from_the_budget_and_a_resume_goes_on_past_the_m_it_has_done(
+        tmp_path):
+    cfg = tiny_config(tmp_path, total_timesteps=64 + 3 * 128 - 5)   # 3 iterations, the last short
+    records = list(agv.train(cfg))
+    assert [(r["m"], r["M"]) for r in records] == [(1, 3), (2, 3), (3, 3)]
+    assert records[-1]["global_step"] == 64 + 3 * 128   # M x T_m after the warm-up's 64
+    out = agv.run(dataclasses.replace(cfg, total_timesteps=64 + 2 * 128), quiet=True)
+    start = agv.load_checkpoint(os.path.join(out, "model.pt"), fit=True)
+    longer = dataclasses.replace(cfg, total_timesteps=64 + 5 * 128)
+    assert [(r["m"], r["M"]) for r in agv.train(longer, start)] == [(3, 5), (4, 5), (5, 5)]
+
+
 def test_random_decisions_warm_up_the_observation_statistics_and_count_as_steps(tmp_path):
     cfg = tiny_config(tmp_path, warmup_steps=100)   # 100 over 4 envs: 25 random decisions each
     record = next(agv.train(cfg))
@@ -1011,8 +1030,9 @@ def test_lines_7_to_12_take_r_i_on_s_t_plus_1_then_n_pre_predictor_steps(tmp_pat
     state = record["state"]
     with torch.no_grad():
         on_next = state["rnd"].r_i(torch.as_tensor(state["obs_norm"].normalise(record["s_next"])))
-    # Eq. (3) on s_t+1, divided by the root of the episode's visits to the cell (the default)
-    np.testing.assert_allclose(record["r_i"], on_next.numpy() * record["episodic_factor"], rtol=1e-5)
+    # Eq. (3) on s_t+1; the paper's arm has no count
+    np.testing.assert_allclose(record["r_i"], on_next.numpy(), rtol=1e-5)
+    assert record["r_i_counted"] is None and record["episodic_factor"] is None
     for n_pre in (1, 3):
         record = next(agv.train(tiny_config(tmp_path, n_pre=n_pre)))
         adam = record["state"]["rnd_opt"]   # its step count, on any of its parameters
@@ -1216,18 +1236,19 @@ def test_episodic_cell_multiplies_r_i_by_that_factor_before_line_13_and_is_off_a
     assert agv.Config(algo="rnd_ppo_count").episodic_cell == 2.0   # the count arm's default
     p1, d1 = next(plain), next(damped)
     np.testing.assert_array_equal(d1["s_next"], p1["s_next"])   # the same first T_m
-    assert (p1["episodic_factor"] == 1).all()
+    assert p1["episodic_factor"] is None and p1["r_i_counted"] is None
     count = agv.EpisodicCount(TINY["num_envs"], agv.SCENES["simple_static"].side, 2.0)
     factor = count.factor(p1["s_next"][..., [0, 2]], p1["done"])
     np.testing.assert_array_equal(d1["episodic_factor"], factor)
     assert factor.min() < 0.5 and factor.max() == 1.0   # revisits damped, first visits not
-    np.testing.assert_allclose(d1["r_i"], p1["r_i"] * factor, rtol=1e-6)
+    np.testing.assert_array_equal(d1["r_i"], p1["r_i"])   # Eq. (3)'s r_i keeps its name
+    np.testing.assert_allclose(d1["r_i_counted"], p1["r_i"] * factor, rtol=1e-6)
     # line 13's statistics are those of the damped r_i
     line_13 = agv.RewardNormaliser(TINY["num_envs"], d1["state"]["r_i_norm"].gamma,
                                    agv.Config().r_i_window)
-    line_13.update(d1["r_i"])
+    line_13.update(d1["r_i_counted"])
     assert float(d1["state"]["r_i_norm"].scale) == pytest.approx(float(line_13.scale))
-    np.testing.assert_allclose(d1["r_i_hat"], d1["r_i"] / line_13.scale, rtol=1e-6)
+    np.testing.assert_allclose(d1["r_i_hat"], d1["r_i_counted"] / line_13.scale, rtol=1e-6)
     # the counts go on into the next iteration, as the episodes do
     d2 = next(damped)
     np.testing.assert_array_equal(d2["episodic_factor"], count.factor(
@@ -1450,7 +1471,11 @@ def test_ctrl_c_saves_everything_and_exits_130_saying_how_to_continue(tmp_path):
     (["--beta", "inf"], "beta must be a finite number"),
     (["--std-max", "1e-400"], "too small for a float"),
     (["--episodic-cell", "-1"], "episodic_cell must be at least 0"),
-    (["--adv-norm", "--batch-size", "1"], "batch_size must be at least 2"),
+    (["--adv-norm", "--batch-size", "1"], "a minibatch of one has not: batch_size 1"),
+    (["--adv-norm", "--batch-size", "3"], "batch_size 3 cuts T_m's 1,024 decisions into such"),
+    (["--num-envs", "4", "--num-steps", "64", "--batch-size", "255", "--adv-norm"],
+     "batch_size 255 cuts T_m's 256 decisions"),
+    (["--adv-norm", "median"], "unknown adv_norm 'median'; valid: off, minibatch, ml-agents"),
     (["--total-timesteps", "1000"], "leaves no training after the 2,048 warm-up steps"),
 ])
 def test_cli_refuses_bad_settings_before_training(argv, message, capsys, tmp_path):
@@ -1654,20 +1679,72 @@ def test_resume_from_a_snapshot_refuses_to_rewind_its_run(finished_run, tmp_path
 
 def test_the_learning_rate_stays_or_with_lr_decay_falls_linearly_to_0(tmp_path):
     """Line 4's schedule: each iteration's lr (metrics.csv) is lr itself by default, and
-    lr x (1 - its first step / total) with --lr-decay."""
-    for decay in (True, False):
+    lr x (1 - its first step / total) with --lr-decay (lr)."""
+    for decay in ("lr", "off"):
         cfg = tiny_config(tmp_path / str(decay), lr_decay=decay)
         rows = agv.read_metrics(os.path.join(agv.run(cfg, quiet=True), "metrics.csv"))
         assert len(rows) == 3
         for r in rows:   # 128 decisions per iteration; the lr is the one it started with
-            share = 1 - (r["global_step"] - 128) / cfg.total_timesteps if decay else 1.0
+            share = 1 - (r["global_step"] - 128) / cfg.total_timesteps if decay == "lr" else 1.0
             assert r["lr"] == pytest.approx(cfg.lr * share, rel=1e-6)
     assert rows[-1]["lr"] == cfg.lr   # the last iteration of a constant schedule: no decay
 
 
+def test_lr_decay_ml_agents_also_decays_epsilon_and_the_entropy_weight_to_its_floors(
+        tmp_path, monkeypatch):
+    """ML-Agents' DecayedValue: (x - floor) x (1 - step / total) + floor, for the step size
+    (floor 1e-10), Eq. (6)'s epsilon (0.1) and the entropy weight (1e-5); by hand at 3/4."""
+    cfg = agv.Config(lr_decay="ml-agents", total_timesteps=1000, lr=4e-4, clip_eps=0.3,
+                     ent_coef=0.02)
+    lr, eps, ent = agv.schedule(cfg, 750)
+    assert lr == pytest.approx((4e-4 - 1e-10) / 4 + 1e-10, rel=1e-12)
+    assert eps == pytest.approx(0.2 / 4 + 0.1) and ent == pytest.approx((0.02 - 1e-5) / 4 + 1e-5)
+    assert agv.schedule(cfg, 0) == pytest.approx((4e-4, 0.3, 0.02))
+    assert agv.schedule(dataclasses.replace(cfg, lr_decay="lr"), 750) == pytest.approx(
+        (1e-4, 0.3, 0.02))   # the step size alone
+    # and train() hands each iteration's values to every minibatch's loss
+    seen, real = [], agv.total_loss
+    monkeypatch.setattr(agv, "total_loss", lambda agent, mb, cfg, eps, ent: seen.append(
+        (eps, ent)) or real(agent, mb, cfg, eps, ent))
+    cfg = tiny_config(tmp_path, lr_decay="ml-agents")
+    rows = agv.read_metrics(os.path.join(agv.run(cfg, quiet=True), "metrics.csv"))
+    per_iteration = len(seen) // len(rows)
+    for k, r in enumerate(rows):
+        want = agv.schedule(cfg, r["global_step"] - 128)
+        assert r["lr"] == pytest.approx(want[0], rel=1e-6)
+        assert set(seen[k * per_iteration:(k + 1) * per_iteration]) == {want[1:]}
+    assert seen[0][0] > seen[-1][0] > 0.1 and seen[0][1] > seen[-1][1] > 1e-5
+
+
+def test_a_run_from_before_the_modes_reads_its_false_and_true_as_off_and_the_first_mode(
+        tmp_path):
+    out = agv.run(tiny_config(tmp_path, total_timesteps=64 + 128), quiet=True)
+    for path in (os.path.join(out, "config.json"),):   # as the version before the modes wrote
+        with open(path) as f:
+            saved = json.load(f)
+        with open(path, "w") as f:
+            json.dump({**saved, "adv_norm": False, "lr_decay": True}, f)
+    ckpt = torch.load(os.path.join(out, "model.pt"), weights_only=True)
+    ckpt["config"].update(adv_norm=False, lr_decay=True)
+    torch.save(ckpt, os.path.join(out, "model.pt"))
+    cfg = agv.Config(**agv.read_config(os.path.join(out, "config.json")))
+    assert (cfg.adv_norm, cfg.lr_decay) == ("off", "lr")
+    loaded = agv.load_checkpoint(os.path.join(out, "model.pt"))["config"]
+    assert agv.Config(**loaded).adv_norm == "off"
+    assert agv.main(["--resume", os.path.join(out, "model.pt"), "--total-timesteps",
+                     str(64 + 2 * 128), "--quiet"]) == 0
+    with open(os.path.join(out, "config.json")) as f:
+        assert json.load(f)["adv_norm"] == "off"
+    parse = lambda *argv: vars(agv.build_parser().parse_args(list(argv)))
+    assert parse("--adv-norm")["adv_norm"] == "minibatch" and parse("--lr-decay")["lr_decay"] == "lr"
+    assert parse("--adv-norm", "ml-agents")["adv_norm"] == "ml-agents"
+    with pytest.raises(ValueError, match="unknown lr_decay 'cosine'; valid: off, lr, ml-agents"):
+        agv.validate(agv.Config(lr_decay="cosine"))
+
+
 def test_extending_a_run_follows_the_new_length_and_renames_old_snapshots(tmp_path):
     run = tmp_path / "e"   # lr_decay: a schedule that depends on the length
-    agv.run(tiny_config(run, total_timesteps=64 + 8 * 128, lr_decay=True), quiet=True)
+    agv.run(tiny_config(run, total_timesteps=64 + 8 * 128, lr_decay="lr"), quiet=True)
     old = agv.read_metrics(run / "metrics.csv")
     step0 = old[-1]["global_step"]
     steps = {p.name: torch.load(p, weights_only=True)["global_step"]
@@ -1908,9 +1985,11 @@ def test_results_table_counts_failed_seeds_in_the_median_and_runs_that_fell_back
     assert "| 2/5 (12%-77%) | >1M (0.20M to >1M) |" in agv.results_markdown([row])
     row["solved"] = [None] * 5
     assert "| 0/5 (0%-43%) | - (none within 1M) |" in agv.results_markdown([row])
-    # the paper column: its one run's step, "not within 1M" where its run never got there,
-    # "not in the paper" for our own scene
-    for scene, paper, says in (("complex_static", 0.2e6, "| 0.20M |"),
+    # the paper column: its figure's step, "not within 1M" where its curve never got there,
+    # "not in the paper" for our own scene; complex_static's is at 4.85, the paper's text says
+    assert "| the paper's figure |" in agv.results_markdown([row])
+    for scene, paper, says in (("complex_static", 0.2e6, "| 0.20M, at 4.85 |"),
+                               ("simple_static", 0.18e6, "| 0.18M |"),
                                ("complex_dynamic", None, "| not within 1M |"),
                                ("warehouse_maze", None, "| not in the paper |")):
         assert says in agv.results_markdown([{**row, "scene": scene, "paper": paper}])
