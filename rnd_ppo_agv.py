@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import collections
 import contextlib
+import cProfile
 import dataclasses
 import errno
 import functools
@@ -34,6 +35,7 @@ import json
 import math
 import multiprocessing
 import os
+import pstats
 import shlex
 import signal
 import sys
@@ -43,14 +45,10 @@ import warnings
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 
-try:   # the run directory's lock (RunFiles.take_lock): fcntl on POSIX, msvcrt on Windows
+try:   # the run directory's lock (RunFiles.take_lock): fcntl on POSIX; elsewhere none
     import fcntl
 except ImportError:
     fcntl = None
-try:
-    import msvcrt
-except ImportError:
-    msvcrt = None
 
 import numpy as np
 import pymunk
@@ -1276,12 +1274,6 @@ def route_table(period=DECISION_PERIOD):
     return "\n".join(lines)
 
 
-def can_touch(scene, target, res=0.1):   # can the AGV get to touch `target` from the start?
-    moves, (x, z) = reachable_cells(scene, res)
-    return bool(((moves >= 0) & (np.hypot(x - target[0], z - target[1])
-                                 <= AGV_RADIUS + TARGET_RADIUS)).any())
-
-
 def reachable_cells(scene, res=0.1):
     """Where the AGV's centre can get to from the start, and in how few moves: a wave over a
     grid of cells of side `res` whose centres keep the AGV (and its contact skin) clear of
@@ -1676,10 +1668,6 @@ def load_state(part, state):
         load_state(part.rms, state["rms"])
     elif isinstance(part, torch.optim.Optimizer):
         params = part.param_groups[0]["params"]
-        if isinstance(state, dict) and "m" in state:   # a model.pt of this file's flat Adam
-            state = dict(part.state_dict(), state={i: dict(
-                step=torch.tensor(float(state["steps"])), exp_avg=m, exp_avg_sq=v)
-                for i, (m, v) in enumerate(zip(state["m"], state["v"]))})
         moments = state["state"].values()
         if len(moments) not in (0, len(params)) or any(
                 m[k].shape != p.shape for m, p in zip(moments, params)
@@ -1789,6 +1777,9 @@ def load_checkpoint(path, device="cpu", fit=False):
             raise RunError(f"{path} holds NaN, inf or no tensor in its {part}'s weights: it is "
                            "no model to evaluate or resume")
     if fit:
+        if any("m" in ckpt[name] for name in ("opt", "rnd_opt")):   # before torch.optim.Adam
+            raise RunError(f"{path} was written by an older version of rnd_ppo_agv.py (its Adam "
+                           "state is that version's own): evaluate it here, resume it there")
         agent, rnd = make_networks(cfg)
         parts = dict(agent=agent, rnd=rnd, opt=torch.optim.Adam(agent.parameters()),
                      rnd_opt=torch.optim.Adam(rnd.f_hat.parameters()),
@@ -1900,9 +1891,6 @@ def lock_exclusively(f):
     """Lock the open file f for this process alone, or raise OSError if another holds it."""
     if fcntl is not None:
         fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    elif msvcrt is not None:
-        f.seek(0)
-        msvcrt.locking(f.fileno(), msvcrt.LK_NBLCK, 1)
     else:
         warnings.warn("no file lock on this platform: do not run two processes on one run "
                       "directory", stacklevel=2)
@@ -2309,7 +2297,7 @@ PAPER_STEPS = {"simple_static": {"rnd_ppo": 0.18e6, "ppo": 0.39e6},
                "complex_dynamic": {"rnd_ppo": 0.24e6, "ppo": None}}
 PAPER_RETURN = {"complex_static": 4.85}   # where the paper's step is at another return than 4.8
 STUDY_STEPS = 1_000_000   # the paper's budget per run
-STUDY_SEEDS = 5           # the README's study: seeds 1-5
+STUDY_SEEDS = 10          # the README's study: seeds 1-10, the same for every arm
 FELL_BELOW = 4.5          # a run that reached SOLVED_RETURN and ended below this fell back
 
 
@@ -2567,12 +2555,35 @@ def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
                               final_return=mean_of([m[-1]["return_mean"] for m in ms]),
                               final_len=mean_of([m[-1]["ep_len_mean"] for m in ms]),
                               fell=sum(bool(solved_at(m)) and m[-1]["return_mean"] < FELL_BELOW
-                                       for m in ms),
+                                       for m in ms), area=[curve_area(m) for m in ms],
                               success=np.mean([evaluation(run_dir(c)) for c in by_algo[algo]])))
         trained = sum(c in todo for cs in by_algo.values() for c in cs)
         say(f"{scene}: {trained} runs trained, {len(ALGOS) * seeds - trained} reused; figures in "
             f"{fig_dir}/")
     return table
+
+
+def curve_area(rows):
+    """A score of a run's whole curve: the mean of return_mean over all rows of its
+    metrics.csv, a row before any episode has ended counting as -1 (an episode cut at MaxStep)."""
+    return float(np.mean([r["return_mean"] if r["episodes"] else -1.0 for r in rows]))
+
+
+def improvement(x, y):
+    """The probability of improvement of Agarwal et al. (2021): that a run of arm X reaches 4.8
+    sooner than a run of arm Y, P(X < Y) + P(X = Y) / 2 over all pairs. x, y: each run's step
+    to 4.8, inf for one that never got there (so two of those tie at 1/2)."""
+    x, y = np.asarray(x, dtype=float)[..., :, None], np.asarray(y, dtype=float)[..., None, :]
+    return np.mean((x < y) + 0.5 * (x == y), axis=(-2, -1))
+
+
+def bootstrap(statistic, *arms, draws=4000, seed=0):
+    """statistic(*arms) and its 95 % percentile-bootstrap interval, the runs of each arm
+    resampled within it: (value, low, high)."""
+    rng = np.random.default_rng(seed)
+    resampled = [rng.choice(np.asarray(a, dtype=float), (draws, len(a))) for a in arms]
+    low, high = np.percentile(statistic(*resampled), [2.5, 97.5])
+    return float(statistic(*map(np.asarray, arms))), float(low), float(high)
 
 
 def mean_of(values):
@@ -2603,8 +2614,9 @@ def results_markdown(table):
     that never got there as later than any (so it is "-" once half the seeds failed); the
     intervals say what so few seeds can tell apart."""
     lines = [f"| scene | algo | seeds at {SOLVED_RETURN} (95 % interval) | median step to it (95 % "
-             f"interval) | the paper's figure | fell below {FELL_BELOW} | final return | final "
-             "length | deterministic success | random success |", "| --- " * 10 + "|"]
+             f"interval) | the paper's figure | mean return over training (95 % interval) | "
+             f"fell below {FELL_BELOW} | final return | final length | deterministic success | "
+             "random success |", "| --- " * 11 + "|"]
     for r in table:
         mega = lambda x: f"{x / 1e6:.2f}M" if math.isfinite(x) else f">{r['budget'] / 1e6:g}M"
         got = [x[0] for x in r["solved"] if x]
@@ -2621,9 +2633,30 @@ def results_markdown(table):
         algo = r["algo"] + (" (beyond the paper)" if "beyond" in ALGO_LABELS[r["algo"]] else "")
         count = f"{len(got)}/{r['seeds']} ({low:.0%}-{high:.0%})" if r.get("reach", True) else \
             f"out of reach at this period: {len(got)}/{r['seeds']}"   # not a learning failure
-        lines.append(f"| {r['scene']} | {algo} | {count} | {steps} | {paper} | {r['fell']} | "
+        area = "{:.2f} ({:.2f} to {:.2f})".format(*bootstrap(lambda a: a.mean(-1), r["area"]))
+        lines.append(f"| {r['scene']} | {algo} | {count} | {steps} | {paper} | {area} | "
+                     f"{r['fell']} | "
                      f"{final[0]} | {final[1]} | "
                      f"{r['success']:.0%} | {r['random']:.0%} |")
+    return "\n".join(lines) + "\n"
+
+
+IMPROVEMENT = (("rnd_ppo", "ppo"), ("rnd_ppo_count", "rnd_ppo"))   # the pairs the study weighs
+
+
+def improvement_markdown(table):
+    """Per scene, the probability that a run of one arm reaches 4.8 sooner than a run of
+    another (improvement), with its bootstrap interval, for the pairs of IMPROVEMENT."""
+    steps = {(r["scene"], r["algo"]): [x[0] if x else math.inf for x in r["solved"]]
+             for r in table}
+    lines = ["| scene | " + " | ".join(f"{a} sooner than {b} (95 % interval)"
+                                       for a, b in IMPROVEMENT) + " |",
+             "| --- " * (1 + len(IMPROVEMENT)) + "|"]
+    for scene in dict.fromkeys(r["scene"] for r in table):
+        cells = ["{:.2f} ({:.2f} to {:.2f})".format(*bootstrap(improvement, steps[scene, a],
+                                                               steps[scene, b]))
+                 if (scene, a) in steps and (scene, b) in steps else "-" for a, b in IMPROVEMENT]
+        lines.append(f"| {scene} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -2654,56 +2687,41 @@ def benchmark_env(scene, num_envs, decisions=300, seed=0, period=DECISION_PERIOD
     return decisions * num_envs / (time.perf_counter() - start)
 
 
-# what --benchmark times: each function's own time, without that of the timed ones it calls
-PHASES = {"env: physics": (AGVArena, "step"), "env: rays and observation": (AGVArena, "_observe"),
-          "policy (line 5)": ("collect",), "predictor (lines 7-12)": ("train_predictor",),
-          "PPO update (lines 17-20)": ("ppo_update",), "run files": (RunFiles, "log")}
-OTHER = "other lines (6, 13-16, count)"   # the rest of the loop, rnd_ppo_count's count too
-
-
-def timed_run(cfg, timed=True):
-    """Steps/s of a run() of cfg and, if `timed`, the seconds of each phase of its loop (from
-    the first collect() on; "start-up" is what comes before), found by wrapping the phases'
-    functions: nothing inside train() knows it is timed."""
-    module, seconds, stack, clock = sys.modules[__name__], collections.defaultdict(float), [], {}
-
-    def wrap(phase, real):
-        def timed_call(*args, **kw):
-            if "loop" not in clock and phase == "policy (line 5)":   # the first iteration
-                clock["loop"] = time.perf_counter()
-                seconds.clear()
-            stack.append(0.0)
-            start = time.perf_counter()
-            try:
-                return real(*args, **kw)
-            finally:
-                spent, inner = time.perf_counter() - start, stack.pop()
-                seconds[phase] += spent - inner
-                if stack:
-                    stack[-1] += spent
-                clock["end"] = time.perf_counter()
-        return timed_call
-    owners = {p: (module, *w) if len(w) == 1 else w for p, w in PHASES.items()} if timed else {}
-    real = {phase: getattr(*where) for phase, where in owners.items()}
+def timed_run(cfg):
+    """Training steps/s of a run() of cfg, as its metrics.csv gives them (nothing timed inside)."""
     with tempfile.TemporaryDirectory() as out:
-        begin = time.perf_counter()
-        try:
-            for phase, (owner, name) in owners.items():
-                setattr(owner, name, wrap(phase, real[phase]))
-            run(dataclasses.replace(cfg, out=out), quiet=True)
-        finally:
-            for phase, (owner, name) in owners.items():
-                setattr(owner, name, real[phase])
-        sps = read_metrics(os.path.join(out, "metrics.csv"))[-1]["sps"]
-    if timed:
-        seconds[OTHER] = clock["end"] - clock["loop"] - sum(seconds.values())
-        seconds["start-up"] = clock["loop"] - begin
-    return sps, seconds
+        run(dataclasses.replace(cfg, out=out), quiet=True)
+        return read_metrics(os.path.join(out, "metrics.csv"))[-1]["sps"]
+
+
+# what --benchmark's profile reports: a function's time with what it calls (cProfile's
+# cumtime), and for a second function, only its calls from the first (line 5's env steps)
+PHASES = {"line 5: collect": (collect,), "  of it, the env: AGVArena.step": (AGVArena.step,
+                                                                              collect),
+          "lines 7-12: train_predictor": (train_predictor,), "lines 17-20: ppo_update":
+          (ppo_update,), "run files: RunFiles.log": (RunFiles.log,)}
+
+
+def profile_shares(cfg):
+    """The share of a run()'s time spent in each of PHASES, read by cProfile (nothing patched;
+    its own cost per call inflates the phases made of many small Python calls)."""
+    profiler = cProfile.Profile()
+    with tempfile.TemporaryDirectory() as out:
+        profiler.runcall(run, dataclasses.replace(cfg, out=out), quiet=True)
+    table = pstats.Stats(profiler).stats   # (file, line, name): (.., cumtime, {caller: ..})
+    total = max(entry[3] for entry in table.values())   # run()'s own cumtime: all of it
+    key = lambda f: (f.__code__.co_filename, f.__code__.co_firstlineno, f.__code__.co_name)
+    shares = {}
+    for phase, (f, *caller) in PHASES.items():
+        entry = table.get(key(f), (0, 0, 0, 0.0, {}))
+        cumtime = entry[4].get(key(caller[0]), (0, 0, 0, 0.0))[3] if caller else entry[3]
+        shares[phase] = cumtime / total
+    return shares
 
 
 def benchmark(cfg, train_steps=51_200):
-    """--benchmark: env steps/s; where a training iteration's time goes, for the three arms;
-    training steps/s with nothing timed inside, at 16, 32 and 64 envs of as many decisions."""
+    """--benchmark: the env's decisions/s, each arm's training steps/s, and where a run's time
+    goes (profile_shares)."""
     import matplotlib
     validate(cfg)
     say(f"machine: {os.cpu_count()} cores; torch {torch.__version__} on {cfg.torch_threads} "
@@ -2712,28 +2730,15 @@ def benchmark(cfg, train_steps=51_200):
               f"{benchmark_env(cfg.scene, n, period=cfg.decision_period):,.0f} at {n} envs"
               for n in (1, 16, 64)))
     cfg = dataclasses.replace(cfg, total_timesteps=train_steps)
-    iterations = math.ceil((train_steps - cfg.warmup_steps) / (cfg.num_envs * cfg.num_steps))
-    say(f"\none iteration ({cfg.num_envs} envs x {cfg.num_steps} decisions), the mean of "
-        f"{iterations} in a {train_steps:,}-step run on {cfg.scene}:\n  {'phase':30s}" +
-        "".join(f"{algo:>18s}" for algo in ALGOS))
-    results = [timed_run(for_algo(cfg, algo))[1] for algo in ALGOS]
-    phases = list(PHASES) + [OTHER]
-    for phase in phases + ["start-up"]:
-        cells = []
-        for seconds in results:
-            total = sum(seconds[p] for p in phases)
-            share = "" if phase == "start-up" else f"{seconds[phase] / total:5.0%}"
-            ms = seconds[phase] * 1e3 / (1 if phase == "start-up" else iterations)
-            cells.append(f"{ms:8.1f} ms {share:>5s}")
-        say(f"  {phase + (' (once)' if phase == 'start-up' else ''):30s}" +
-            "".join(f"{c:>18s}" for c in cells))
-    steps = cfg.num_envs * cfg.num_steps
-    say(f"\ntraining steps/s, nothing timed inside, {steps} decisions per iteration:")
-    for n in (n for n in (16, 32, 64) if steps % n == 0):
-        row = [timed_run(dataclasses.replace(for_algo(cfg, algo), num_envs=n, num_steps=steps // n),
-                         timed=False)[0] for algo in ALGOS]
-        say(f"  {n:3d} envs x {steps // n:3d} decisions: " + ", ".join(
-            f"{algo} {sps:8,.0f}" for algo, sps in zip(ALGOS, row)))
+    timed_run(dataclasses.replace(cfg, total_timesteps=cfg.warmup_steps + 4096))   # warm-up
+    say(f"\ntraining steps/s, a {train_steps:,}-step run of {cfg.num_envs} envs x "
+        f"{cfg.num_steps} decisions: " + ", ".join(
+              f"{algo} {timed_run(for_algo(cfg, algo)):,.0f}" for algo in ALGOS))
+    shares = [profile_shares(for_algo(cfg, algo)) for algo in ALGOS]
+    say(f"\nwhere a run's time goes (cProfile, which slows Python calls):\n  {'':36s}" +
+        "".join(f"{algo:>14s}" for algo in ALGOS))
+    for phase in PHASES:
+        say(f"  {phase:36s}" + "".join(f"{share[phase]:>14.0%}" for share in shares))
 
 
 # =============================================================================================
@@ -2942,7 +2947,8 @@ def study(given, seeds, jobs):
     cfg = Config(**{**given, "total_timesteps": given.get("total_timesteps", STUDY_STEPS)})
     for scene, algo in ((s, a) for s in scenes for a in ALGOS):
         validate(dataclasses.replace(for_algo(cfg, algo), scene=scene))
-    table = results_markdown(compare(cfg, scenes, seeds, jobs))
+    rows = compare(cfg, scenes, seeds, jobs)
+    table = results_markdown(rows) + "\n" + improvement_markdown(rows)
     tag = figure_tag(cfg, seeds) + ("" if scenes == list(SCENES) else "__" + "__".join(scenes))
     write_atomic(os.path.join("figures", f"results{tag}.md"), lambda f: f.write(table.encode()))
     if not tag:

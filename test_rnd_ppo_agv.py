@@ -105,8 +105,9 @@ def test_shelves_block_every_straight_path_and_leave_every_target_reachable(name
     for target in scene.targets:
         # (a) the straight line from the start is blocked by a shelf
         assert any(segment_blocked(scene.start, target, s) for s in scene.shelves), target
-        # (b) a path of AGV-clear cells leads from the start to the target
-        assert agv.can_touch(scene, target), f"{name}: target {target} unreachable"
+    # (b) a path of AGV-clear cells leads from the start to every target
+    assert all(map(math.isfinite, agv.route_metres(scene))), f"{name}: a target is unreachable"
+    for target in scene.targets:
         # (c) neither start nor target overlaps a shelf
         for shelf in scene.shelves:
             assert agv.box_distance(target, shelf) > agv.TARGET_RADIUS
@@ -171,6 +172,7 @@ def test_each_scene_is_solvable_at_the_default_period_and_one_whose_route_is_too
     # the study names such a scene, never counting it as a learning failure
     row = dict(scene="short_maze", algo="rnd_ppo", seeds=5, budget=1e6, paper=None, fell=0,
                final_return=-1.0, final_len=500, success=0.0, random=0.0, solved=[None] * 5,
+               area=[-1.0] * 5,
                reach=False)
     assert "| out of reach at this period: 0/5 |" in agv.results_markdown([row])
     # and the README's arena table is the code's, at the default period
@@ -182,7 +184,7 @@ def test_an_unreachable_target_is_found_and_warned_about():
     scene = open_scene(shelves=((-10.0, 2.0, 10.0, 3.0),))
     with pytest.warns(UserWarning, match="cannot reach target"):
         agv.AGVArena(scene)
-    assert not agv.can_touch(scene, scene.targets[0])
+    assert agv.route_metres(scene) == (math.inf,)
     # A gap wider than the AGV and the skins on both sides (1 + 2 x 0.11 m) by more than the
     # search's 10 cm cells lets it through; one a little narrower does not.
     width = 2 * (agv.AGV_RADIUS + agv.CONTACT_SKIN)
@@ -191,7 +193,7 @@ def test_an_unreachable_target_is_found_and_warned_about():
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             agv.AGVArena(scene)
-        assert agv.can_touch(scene, scene.targets[0]) == passes and bool(caught) != passes
+        assert math.isfinite(agv.route_metres(scene)[0]) == passes and bool(caught) != passes
 
 
 def test_bad_user_scenes_are_refused_by_the_arena_and_lists_are_welcome():
@@ -555,6 +557,18 @@ def test_benchmark_counts_decisions_times_copies_per_second(monkeypatch):
     clock = iter([100.0, 102.0])                       # the timed loop takes 2 "seconds"
     monkeypatch.setattr(agv.time, "perf_counter", lambda: next(clock))
     assert agv.benchmark_env("simple_static", 4, decisions=10) == 10 * 4 / 2.0
+
+
+def test_the_benchmark_s_profile_patches_nothing_and_its_shares_nest(tmp_path):
+    before = {name: getattr(agv, name) for name in ("collect", "train_predictor", "ppo_update")}
+    step, log = agv.AGVArena.step, agv.RunFiles.log
+    cfg = agv.Config(**{**TINY, "total_timesteps": 64 + 3 * 128})
+    shares = agv.profile_shares(cfg)
+    assert {name: getattr(agv, name) for name in before} == before
+    assert agv.AGVArena.step is step and agv.RunFiles.log is log
+    assert 0 < shares["  of it, the env: AGVArena.step"] < shares["line 5: collect"] < 1
+    assert 0 < shares["lines 17-20: ppo_update"] < 1 and 0 < shares["run files: RunFiles.log"] < 1
+    assert sum(v for k, v in shares.items() if not k.startswith(" ")) < 1
 
 
 # =============================================================================================
@@ -1829,11 +1843,11 @@ def test_a_bad_model_file_gets_one_line_for_eval_and_resume(kind, finished_run, 
     assert sorted(os.listdir(tmp_path)) == ["model.pt"]   # nothing written beside it
 
 
-def test_a_model_of_the_flat_adam_resumes_its_moments_converted_and_evaluates(finished_run,
-                                                                              tmp_path):
-    """A model.pt from before torch.optim.Adam holds this file's own flat Adam (steps, lr, and
-    the moments m and v, one tensor per parameter): it evaluates, and it resumes with the
-    moments and the step count as torch.optim.Adam's state."""
+def test_a_model_of_the_flat_adam_of_an_older_version_evaluates_and_is_refused_a_resume(
+        finished_run, tmp_path, capsys):
+    """A model.pt from before torch.optim.Adam holds that version's own flat Adam (steps, lr,
+    and the moments m and v): its policy evaluates, and a resume is refused in one line that
+    says where it came from, the file left as it was."""
     run = copy_run(finished_run, tmp_path / "old")
     ckpt = torch.load(run / "model.pt", weights_only=True)
     old = {}
@@ -1842,34 +1856,19 @@ def test_a_model_of_the_flat_adam_resumes_its_moments_converted_and_evaluates(fi
         old[name] = {"steps": int(moments[0]["step"]), "lr": ckpt[name]["param_groups"][0]["lr"],
                      "m": [m["exp_avg"] for m in moments], "v": [m["exp_avg_sq"] for m in moments]}
     torch.save({**ckpt, **old}, run / "model.pt")
+    assert agv.main(["--eval", str(run / "model.pt"), "--episodes", "1"]) == 0
+    capsys.readouterr()
+    before = files_of(run)
+    assert agv.main(["--resume", str(run / "model.pt"), "--total-timesteps",
+                     str(ckpt["global_step"] + 128), "--quiet"]) == 1
+    assert "was written by an older version of rnd_ppo_agv.py" in one_error_line(capsys)
+    assert files_of(run) == before
     agent, _ = agv.make_networks(agv.Config(**ckpt["config"]))
     opt = torch.optim.Adam(agent.parameters(), fused=True)
-    agv.load_state(opt, old["opt"])
-    for p, m, v in zip(agent.parameters(), old["opt"]["m"], old["opt"]["v"]):
-        state = opt.state[p]
-        assert torch.equal(state["exp_avg"], m) and torch.equal(state["exp_avg_sq"], v)
-        assert state["step"].item() == old["opt"]["steps"] > 0
-    assert agv.main(["--eval", str(run / "model.pt"), "--episodes", "1"]) == 0
-    total = ckpt["global_step"] + 128
-    assert agv.main(["--resume", str(run / "model.pt"), "--total-timesteps", str(total),
-                     "--quiet"]) == 0
-    assert torch.load(run / "model.pt", weights_only=True)["global_step"] == total
     with pytest.raises(ValueError, match="other shapes"):   # moments of another network
-        agv.load_state(opt, dict(old["opt"], m=old["opt"]["m"][::-1]))
-
-def test_a_bad_place_gets_one_line(tmp_path, capsys, monkeypatch):
-    (tmp_path / "afile").write_text("x")
-    for out, message in ((tmp_path / "afile", "is a file"),
-                         (tmp_path / "afile" / "x", "cannot make the run directory")):
-        assert agv.main(["--out", str(out), "--total-timesteps", "3000", "--quiet"]) == 1
-        assert message in one_error_line(capsys)
-    assert (tmp_path / "afile").read_text() == "x"
-    monkeypatch.setattr(agv.os, "access", lambda *a: False)   # a read-only folder (we are root)
-    monkeypatch.setattr(agv, "evaluate", lambda *a: pytest.fail("evaluated before the check"))
-    model = tmp_path / "model.pt"
-    model.write_bytes(b"")
-    assert agv.main(["--eval", str(model), "--render"]) == 1
-    assert "read-only" in one_error_line(capsys)
+        moments = {"state": {i: {"exp_avg": m, "exp_avg_sq": m} for i, m in
+                             enumerate(reversed(old["opt"]["m"]))}}
+        agv.load_state(opt, dict(opt.state_dict(), **moments))
 
 
 def test_a_full_disk_is_named_and_keeps_the_previous_file(tmp_path):
@@ -1974,11 +1973,50 @@ def test_solved_is_the_first_return_of_4_8_over_a_full_window_of_100_episodes():
     assert agv.solved_at(rows[:2]) is None
 
 
+def test_the_score_of_the_whole_curve_counts_a_row_before_any_episode_as_minus_1():
+    rows = [dict(episodes=0, return_mean=math.nan), dict(episodes=3, return_mean=2.0),
+            dict(episodes=9, return_mean=4.0), dict(episodes=20, return_mean=4.9)]
+    assert agv.curve_area(rows) == pytest.approx((-1 + 2 + 4 + 4.9) / 4)
+    # its bootstrap over runs: the mean of the runs' scores, within the runs' range
+    value, low, high = agv.bootstrap(lambda a: a.mean(-1), [1.0, 2.0, 6.0])
+    assert value == 3.0 and 1.0 <= low < 3.0 < high <= 6.0
+
+
+def test_the_probability_of_improvement_by_hand():
+    inf = math.inf
+    # pairs (1, 2), (1, 3), (2, 2), (2, 3): sooner, sooner, a tie, sooner
+    assert agv.improvement([1, 2], [2, 3]) == pytest.approx(3.5 / 4)
+    assert agv.improvement([inf], [inf]) == 0.5             # two that never got there tie
+    assert agv.improvement([100, inf], [inf, inf]) == 0.75  # one always sooner, one always tied
+    assert agv.improvement([5, 7], [1, 2]) == 0.0
+    # the interval resamples each arm's runs within it: all sooner, so it cannot move
+    assert agv.bootstrap(agv.improvement, [1, 2, 3], [inf, inf, 9]) == (1.0, 1.0, 1.0)
+    value, low, high = agv.bootstrap(agv.improvement, [1, inf, 3, inf], [2, inf, 4, 5])
+    # 1 is sooner than all 4; 3 than inf, 4 and 5; each inf ties the one inf: (4 + 3 + 2 x 0.5)
+    assert value == (4 + 3 + 2 * 0.5) / 16
+    assert 0 <= low < value < high <= 1
+    # the study's table: one row per scene, the pairs it weighs
+    row = lambda algo, solved: dict(scene="s", algo=algo, solved=solved)
+    table = agv.improvement_markdown([row("ppo", [None, None]), row("rnd_ppo", [(10, 0), None]),
+                                      row("rnd_ppo_count", [(5, 0), (20, 0)])])
+    assert "| s | 0.75 (" in table   # rnd_ppo sooner than ppo: (10, inf) beats 1 + ties 0.5
+    assert table.splitlines()[2].split(" | ")[2].startswith("0.75")   # the count: 3 of 4
+
+
+def test_the_study_gives_every_arm_the_same_seeds_1_to_10(tmp_path):
+    runs = agv.study_runs(agv.Config(total_timesteps=agv.STUDY_STEPS), "complex_static",
+                          agv.STUDY_SEEDS)
+    assert set(runs) == set(agv.ALGOS)
+    assert {algo: [c.seed for c in cs] for algo, cs in runs.items()} == {
+        algo: list(range(1, 11)) for algo in agv.ALGOS}
+
+
 def test_results_table_counts_failed_seeds_in_the_median_and_runs_that_fell_back():
     row = dict(scene="s", algo="rnd_ppo", seeds=5, budget=1e6, paper=None, fell=1,
                final_return=4.0, final_len=100, success=0.8, random=0.1,
-               solved=[(0.2e6, 1), (0.4e6, 1), None, (0.3e6, 1), None])
+               solved=[(0.2e6, 1), (0.4e6, 1), None, (0.3e6, 1), None], area=[2.0] * 5)
     line = agv.results_markdown([row]).splitlines()[2]
+    assert "| 2.00 (2.00 to 2.00) |" in line   # the curve's score: the same in every run
     # median of 0.2, 0.3, 0.4, inf, inf; resampled seeds put it anywhere from 0.2 to inf
     assert "| 3/5 (23%-88%) | 0.40M (0.20M to >1M) |" in line and "| 1 |" in line
     row["solved"] = [(0.2e6, 1), None, None, (0.3e6, 1), None]
@@ -2029,7 +2067,7 @@ def test_compare_trains_the_three_arms_then_reuses_them(tmp_path, monkeypatch, c
     stamps = [(r / "model.pt").stat().st_mtime_ns for r in runs]
     assert all((r / "eval.json").exists() for r in runs)   # evaluated once, in the pool
     # a study of another number of seeds draws its own figures, beside the README's
-    assert agv.figure_tag(cfg, 1) == tag + "__1seeds" and agv.figure_tag(cfg, 5) == tag
+    assert agv.figure_tag(cfg, 1) == tag + "__1seeds" and agv.figure_tag(cfg, 10) == tag
     assert (root / "figures" / f"simple_static{tag}__1seeds_curves.png").exists()
     assert not (root / "figures" / f"simple_static{tag}_curves.png").exists()
     rows = agv.compare(cfg, ["simple_static"], seeds=1, jobs=2)
