@@ -130,19 +130,21 @@ class Config:
                              "the paper; ML-Agents' RND default: 1e-4)")
     ent_coef: float = _setting(0.01, "weight of the entropy bonus on line 19 (not in the paper; "
                                "ML-Agents' beta: 5e-3, decayed to 1e-5)")
-    vf_coef: float = _setting(0.5, "weight of the critic's squared error on line 19 (not in "
-                              "the paper; ML-Agents: 0.5, on the clipped value loss)")
+    vf_coef: float = _setting(0.5, "weight of half the critic's squared error, summed over the "
+                              "value heads, on line 19 (not in the paper; ML-Agents: 0.5 x the "
+                              "heads' mean of the clipped error, the same with 2 heads)")
     max_grad_norm: float = _setting(0.5, "gradient norm clip of each PPO step (not in the "
                                     "paper; ML-Agents clips none: 1e9 for its way)")
     hidden: int = _setting(128, "units per hidden layer of policy and critic (not in the "
                            "paper; ML-Agents' default: 128)")
     layers: int = _setting(2, "hidden layers of policy and critic (not in the paper; "
                            "ML-Agents' default: 2)")
-    rnd_hidden: int = _setting(64, "units per hidden layer of f and f_hat, 2 layers (not in the "
-                               "paper; ML-Agents' RND: its network_settings, 128 x 2 by "
-                               "default; PyramidsRND: 64 x 3)")
+    rnd_hidden: int = _setting(64, "units of f's and f_hat's 2 hidden layers, 76 -> 64 -> 64 "
+                               "-> k (not in the paper; ML-Agents' RND: network_settings' 2 "
+                               "Swish layers, 76 -> 128 -> 128, the last one f; PyramidsRND: "
+                               "64 x 3)")
     rnd_k: int = _setting(64, "k, the output size of f and f_hat, Eq. (3) (not in the paper; "
-                          "ML-Agents' RND: the last hidden layer's, 128 by default)")
+                          "ML-Agents' RND: its last layer's units, 128 by default)")
     decision_period: int = _setting(5, "physics steps of 0.02 s per decision, the action held "
                                     "(not in the paper; ML-Agents' DecisionRequester "
                                     "default: 5)", DIFFER)
@@ -194,7 +196,7 @@ AGV_RADIUS = 0.5          # agent and target are spheres of radius 0.5 (Section 
 TARGET_RADIUS = 0.5
 HEIGHT_Y = 0.5            # the constant Y of every body; kept in the observation as the paper does
 AGV_MASS = 1.0            # ML-Agents' RollerBall agent
-FORCE_MAX = 10.0          # N; action 1.0 = RollerBall's force multiplier 10
+FORCE_MAX = 10.0          # newtons; action 1.0 = RollerBall's force multiplier 10
 TOP_SPEED = 4.0           # m/s reached under a full, held force (set through the damping below)
 PHYSICS_DT = 0.02         # s; Unity's fixed time step
 DECISION_PERIOD = 5       # physics steps per decision, action held (ML-Agents DecisionRequester's
@@ -677,10 +679,11 @@ class RND(nn.Module):
 def gae(r, v, v_next, terminated, done, gamma, lam):
     """Advantages A_t and returns A_t + V(s_t) by generalised advantage estimation.
 
-    r, v (T, N): rewards and V(s_t); v_next (T, N): V(s_{t+1}), where s_{t+1} is the final obs
-    of an episode that ended at t; terminated, done (T, N) booleans (done = terminated or
-    truncated). A terminated episode has no future (no bootstrap); a truncated one was cut by
-    MaxStep, so its future is bootstrapped from V(final obs). The recursion stops at any end.
+    r, v (T, num_envs): rewards and V(s_t); v_next: V(s_{t+1}), where an episode was cut at t
+    the value of its final obs; terminated, done: booleans (done = terminated or truncated).
+    A terminated episode has no future: its v_next is multiplied by 0, whatever it holds. A
+    truncated one was cut by MaxStep, so its future is bootstrapped from V(final obs). The
+    recursion stops at any end.
     Eq. (4) of the paper (its discount is called beta there, its sum starts at t' > t; the usual
     one, here, at t' = t) is the lam = 1 case: A_t = sum_{t' >= t} gamma^(t'-t) r_t' - V(s_t),
     bootstrapped at the horizon."""
@@ -744,7 +747,8 @@ def total_loss(agent, mb, cfg, clip_eps, ent_coef):
 # Where the defaults differ from the paper's text or, where it is silent, from ML-Agents'
 # defaults (which made its numbers); each with its source and the flag of the other way.
 # ML-Agents as read in Unity-Technologies/ml-agents, ml-agents/mlagents/trainers/: settings.py
-# (defaults), ppo/trainer.py (advantages), ppo/optimizer_torch.py (losses, schedules),
+# (defaults), ppo/trainer.py (the advantages' mean), trainer/on_policy_trainer.py (their
+# normalisation, the minibatches), ppo/optimizer_torch.py (losses, schedules),
 # torch_entities/components/reward_providers/rnd_reward_provider.py, torch_entities/layers.py.
 #   the budget  300k steps, the study 1M (the paper's); its text and axes say "episodes" where
 #               ML-Agents counts decisions, and 0.18M episodes of 280 steps would be 50M
@@ -774,10 +778,10 @@ def total_loss(agent, mb, cfg, clip_eps, ent_coef):
 #               clamp(a, -3, 3) / 3; no flag); constant step size, epsilon and entropy weight
 #               (ours, round 9; ML-Agents decays all three: --lr-decay ml-agents)
 #   sizes       B 256, T_m 16 x 64, entropy 0.01, predictor lr 1e-3, beta 2 on r_i_hat, f and
-#               f_hat 64 x 2 to k = 64 (ours, rounds 1-2; ML-Agents: 1024, 10240, 5e-3, 1e-4,
-#               strength 1.0 on raw r_i (0.01 in its PyramidsRND example), 128 x 2 to 128;
-#               each its flag); tanh, and Adam's eps 1e-5 for theta (ML-Agents: Swish, and
-#               torch's 1e-8; no flag)
+#               f_hat 76 -> 64 -> 64 -> k = 64 (ours, rounds 1-2; ML-Agents: 1024, 10240, 5e-3,
+#               1e-4, strength 1.0 on raw r_i (0.01 in its PyramidsRND example), 76 -> 128 ->
+#               128; each its flag); tanh in theta, LeakyReLU in f and f_hat, and Adam's eps
+#               1e-5 for theta (ML-Agents: Swish in all, and torch's 1e-8; no flag)
 #   the arena   5 physics steps per decision (ML-Agents' DecisionRequester; the paper gives
 #               none: --decision-period), chosen as at 2 and 1 the PPO baseline fails
 #               simple_static, which the paper's PPO solves; MaxStep counts decisions
@@ -855,8 +859,8 @@ def collect(arena, agent, obs_norm, obs, rng, T):
         v_next = np.concatenate([v[1:], v_last[None]])
         # an episode cut by MaxStep would have gone on: its final observation's value
         v_next[truncated] = v_final[truncated]
-        # r_i's head (H = 2) at every end, a termination too: r_i's return never ends (gae
-        # drops V_e(s_t+1) where an episode terminated, as r_e's future is 0 there)
+        # r_i's head (H = 2) at every end, a termination too: r_i's return never ends (where
+        # an episode terminated, gae drops V(s_t+1) of r_e's head, or of the one head on r)
         v_next[terminated, 1:] = v_final[terminated, 1:]
         batch = dict(s_hat=s_hat, s_next=s_next, a=a, r_e=r_e, terminated=terminated,
                      truncated=truncated, done=done, logp=logp.cpu().numpy().reshape(T, num_envs),
@@ -953,10 +957,10 @@ def train(cfg, start=None):
             obs_norm.update(arena.step(rng.uniform(-1, 1, (num_envs, 2)))[0])
         obs, _ = arena.reset()
 
-    # Line 4: for m = 1 to M; a resumed run goes on after the iterations it has done, those
-    # that the steps still to go leave out
-    done = M - math.ceil((cfg.total_timesteps - global_step) / (num_envs * T))
-    for m in range(done + 1, M + 1):
+    # Line 4: for m = 1 to M; a resumed run starts after the m_done iterations its
+    # checkpoint holds (M less those that the steps still to go need)
+    m_done = M - math.ceil((cfg.total_timesteps - global_step) / (num_envs * T))
+    for m in range(m_done + 1, M + 1):
         lr, clip_eps, ent_coef = schedule(cfg, global_step)   # constant, or --lr-decay's
         opt.param_groups[0]["lr"] = lr
         # Line 5: collect T_m = {s_t, s_t+1, a_t, r_e_t} by running pi_theta for T decisions
@@ -1001,9 +1005,9 @@ def train(cfg, start=None):
             adv_i, ret_i = gae(beta * r_i_hat, v[..., 1], v_next[..., 1], np.zeros_like(done),
                                done, cfg.gamma_i, cfg.gae_lambda)
             adv, ret = adv_e + adv_i, np.stack([ret_e, ret_i], axis=-1)   # line 15, summed
-            if cfg.adv_norm == "ml-agents":   # its ppo/trainer.py: the heads' mean
-                adv = adv / 2
-        if cfg.adv_norm == "ml-agents":   # normalised over all of T_m, once (its _update_policy)
+            if cfg.adv_norm == "ml-agents":   # its ppo/trainer.py: the heads' mean (the
+                adv = adv / 2                 # normalisation below undoes it: kept to mirror)
+        if cfg.adv_norm == "ml-agents":   # over all of T_m, once (its on_policy_trainer.py)
             adv = (adv - adv.mean()) / (adv.std() + 1e-10)
         # Lines 17-20: E epochs of minibatches of B, maximising Eq. (6) with Adam
         data = {k: torch.as_tensor(x.reshape(T * num_envs, *x.shape[2:]), dtype=torch.float32,
@@ -2890,7 +2894,7 @@ def flag_options(field):
     default = ", ".join(f"{a} {v:g}" for a, v in own.items()) if own else default
     kind = {"action": argparse.BooleanOptionalAction} if field_type(field) is bool else \
         {"type": finite_float if field_type(field) is float else field_type(field)}
-    if field.name in MODES:   # --adv-norm alone: its first mode on, as when it was on or off
+    if field.name in MODES:   # --adv-norm alone: its first mode after off, the old "on"
         kind.update(nargs="?", const=MODES[field.name][1], metavar="|".join(MODES[field.name]))
     return dict(dest=field.name, default=argparse.SUPPRESS,
                 help=f"{field.metadata['help']} (default: {default})", **kind)
