@@ -1133,12 +1133,10 @@ def validate(cfg, scene=None):
                             f"got {value:g}")
     if problems:
         raise ValueError("invalid settings:\n  " + "\n  ".join(problems))
-    for name, (low, high) in LIMITS.items():
-        value = getattr(cfg, name)
-        if not (low <= value and (high is None or value <= high)):
-            problems.append(f"{name} must be at least {low}, got {value}" if high is None else
-                            f"{name} must lie in [{low}, {'2^63-1' if name == 'seed' else high}]"
-                            f", got {value}")
+    problems += [f"{name} must be at least {low}, got {value}" if high is None else
+                 f"{name} must lie in [{low}, {'2^63-1' if name == 'seed' else high}], got {value}"
+                 for name, (low, high) in LIMITS.items() for value in [getattr(cfg, name)]
+                 if not low <= value <= (math.inf if high is None else high)]
     if not problems and bytes_needed(cfg) > MAX_BYTES:
         problems.append(f"these sizes (hidden {cfg.hidden} x {cfg.layers}, rnd_hidden "
                         f"{cfg.rnd_hidden}, rnd_k {cfg.rnd_k}, num_envs {cfg.num_envs} x "
@@ -1360,7 +1358,12 @@ def run(cfg, resume=None, overwrite=False, quiet=False):
     under the lock: a second process cannot go on from a step the first has moved past."""
     if resume:   # a bad checkpoint is refused before anything is written, then read again
         validate(cfg, scene_from_dict(load_checkpoint(resume, fit=True)["scene"]))
-        cfg = dataclasses.replace(cfg, out=resume_dir(cfg, resume))
+        # it goes on where model.pt really lies, through any link (no link makes one run write
+        where = os.path.dirname(os.path.realpath(resume))   # into another run's files)
+        if cfg.out and os.path.realpath(cfg.out) != where:
+            raise ValueError(f"--resume goes on in {where!r}, where its model.pt lies; "
+                             f"drop --out {cfg.out!r}")
+        cfg = dataclasses.replace(cfg, out=where)
     else:
         validate(cfg)
     files = RunFiles(cfg, quiet)
@@ -1381,10 +1384,9 @@ def run(cfg, resume=None, overwrite=False, quiet=False):
 
 def metrics_of(record, cfg):
     """The metrics.csv columns of one iteration's record, but for the episode statistics."""
-    state, last, kls = record["state"], record["updates"][-1][-1], []
-    for step in record["updates"][-1]:   # approximate KL (joschu.net/blog/kl-approx.html)
-        log_ratio = step["logp"] - step["logp_old"]
-        kls.append(((log_ratio.exp() - 1) - log_ratio).mean().item())
+    state, last = record["state"], record["updates"][-1][-1]
+    kls = [((r.exp() - 1) - r).mean().item()   # approximate KL (joschu.net/blog/kl-approx.html)
+           for r in (s["logp"] - s["logp_old"] for s in record["updates"][-1])]
     return dict(
         r_i_mean=float((record["r_i"] if record["r_i_counted"] is None else
                         record["r_i_counted"]).mean()), policy_loss=last["policy_loss"].item(),
@@ -1404,19 +1406,7 @@ def explained_variance(ret, v):   # 1: a perfect critic; 0: no better than the m
     return float(1 - np.var(ret - v) / max(np.var(ret), 1e-12))
 
 
-def check_finite(record, step):
-    """A NaN or inf in a loss of the iteration that started at `step` stops training."""
-    steps = [s for epoch in record["updates"] for s in epoch]
-    for name, losses in (("RND loss", record["rnd_losses"]),
-                         ("policy loss", [s["policy_loss"] for s in steps]),
-                         ("value loss", [s["value_loss"] for s in steps])):
-        for loss in losses:
-            if not math.isfinite(loss.item()):
-                raise FloatingPointError(f"{name} is {loss.item()} at step {step:,}; "
-                                         "training stopped.")
-
-
-class RunFiles:
+class RunFiles(contextlib.AbstractContextManager):
     """Everything run() writes, in run_dir(cfg): config.json at the start, a metrics.csv row
     per iteration, model.pt every CHECKPOINT_EVERY iterations and on leaving the `with` block
     (the end, a signal, a NaN), model_25pct.pt ... at 25 % ... of training, curves.png."""
@@ -1444,7 +1434,10 @@ class RunFiles:
             raise RunError(f"{self.out} already holds a run; {go_on}start it again with "
                            "--overwrite")
         scene = scene_from_dict(ckpt["scene"]) if ckpt else get_scene(self.cfg.scene)
-        self.columns = metrics_columns(scene)
+        # in a dynamic scene, each target spot's success rate in the same window (which target a
+        # run misses, and since when)
+        self.columns = METRICS + tuple(f"success_spot{k}" for k in range(len(scene.targets))
+                                       if len(scene.targets) > 1)
         self.settings = dict(config=dataclasses.asdict(self.cfg), scene=json.loads(json.dumps(
             dataclasses.asdict(scene))))   # the scene's tuples as lists
         if ckpt is not None:
@@ -1476,8 +1469,12 @@ class RunFiles:
         except OSError as e:
             raise RunError(f"cannot make the run directory {self.out!r} or write in it: "
                            f"{e.strerror}") from None
-        try:
-            lock_exclusively(self.lock)
+        try:   # for this process alone, or OSError if another holds it
+            if fcntl is None:
+                warnings.warn("no file lock on this platform: do not run two processes on one "
+                              "run directory")
+            else:
+                fcntl.flock(self.lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
             other = "?"
             with contextlib.suppress(OSError):   # Windows: the locked byte cannot be read
@@ -1521,7 +1518,15 @@ class RunFiles:
     def log(self, record):
         """One iteration done: a metrics row, a progress line, checkpoints when due."""
         global_step, total = record["global_step"], self.cfg.total_timesteps
-        check_finite(record, self.step)
+        # a NaN or inf in a loss of the iteration that started at self.step stops training
+        steps = [s for epoch in record["updates"] for s in epoch]
+        for name, losses in (("RND loss", record["rnd_losses"]),
+                             ("policy loss", [s["policy_loss"] for s in steps]),
+                             ("value loss", [s["value_loss"] for s in steps])):
+            for loss in losses:
+                if not math.isfinite(loss.item()):
+                    raise FloatingPointError(f"{name} is {loss.item()} at step {self.step:,}; "
+                                             "training stopped.")
         self.episodes.extend(record["episodes"])
         elapsed = time.perf_counter() - self.t0
         ep = np.array(self.episodes, dtype=float).reshape(-1, 4)
@@ -1578,9 +1583,6 @@ class RunFiles:
         model = snapshot_path(self.out, 100)
         return (f"{model} holds step {self.last_good['global_step']:,}; continue with: "
                 f"python rnd_ppo_agv.py --resume {shlex.quote(model)}")
-
-    def __enter__(self):
-        return self
 
     def __exit__(self, kind, error, traceback):
         """Leaving run()'s loop, whatever happened: the last finished iteration saved, with its
@@ -1732,6 +1734,8 @@ SINCE = {"episodic_cell": 0.0, "decision_period": 5}
 def as_today(saved):   # a saved config as this version reads it: SINCE, and OLD_MODES' modes
     return {**SINCE, **saved, **{k: OLD_MODES[k][v] for k, v in saved.items()
                                  if k in OLD_MODES and isinstance(v, bool)}}
+
+
 CHECKPOINT_KEYS = dict(config=dict, scene=dict, global_step=int, wall_s=(int, float),
                        episodes=list, rng=dict, arena_rng=dict, torch_rng=torch.Tensor,
                        **dict.fromkeys(PARTS, dict))
@@ -1781,12 +1785,11 @@ def load_checkpoint(path, device="cpu", fit=False):
             raise RunError(f"{path} was written by an older version of rnd_ppo_agv.py (its Adam "
                            "state is that version's own): evaluate it here, resume it there")
         agent, rnd = make_networks(cfg)
-        parts = dict(agent=agent, rnd=rnd, opt=torch.optim.Adam(agent.parameters()),
-                     rnd_opt=torch.optim.Adam(rnd.f_hat.parameters()),
-                     obs_norm=RunningMeanStd(OBS_DIM),
-                     r_e_norm=RewardNormaliser(cfg.num_envs, 0.0),
-                     r_i_norm=RewardNormaliser(cfg.num_envs, 0.0))
-        for name, part in parts.items():
+        for name, part in dict(agent=agent, rnd=rnd, opt=torch.optim.Adam(agent.parameters()),
+                               rnd_opt=torch.optim.Adam(rnd.f_hat.parameters()),
+                               obs_norm=RunningMeanStd(OBS_DIM),
+                               r_e_norm=RewardNormaliser(cfg.num_envs, 0.0),
+                               r_i_norm=RewardNormaliser(cfg.num_envs, 0.0)).items():
             load_part(part, ckpt, name, path)
     return ckpt
 
@@ -1801,23 +1804,6 @@ def load_part(part, ckpt, name, path):
 
 def first_line(error):   # the gist of an error message: its first sentence
     return (str(error).strip().splitlines() or [type(error).__name__])[0].split(". ")[0]
-
-
-def resume_dir(cfg, resume):
-    """The directory a resumed run goes on in: the one its model.pt really lies in, through
-    any link, so that a link never makes one run write into another run's files."""
-    where = os.path.dirname(os.path.realpath(resume))
-    if cfg.out and os.path.realpath(cfg.out) != where:
-        raise ValueError(f"--resume goes on in {where!r}, where its model.pt lies; "
-                         f"drop --out {cfg.out!r}")
-    return where
-
-
-def metrics_columns(scene):
-    """METRICS, and in a dynamic scene each target spot's success rate in the same window
-    (success_spot0, ...: which target a run misses, and since when)."""
-    return METRICS + tuple(f"success_spot{k}" for k in range(len(scene.targets)) if
-                           len(scene.targets) > 1)
 
 
 def metrics_line(row, columns=METRICS):
@@ -1865,10 +1851,8 @@ def read_config(path):   # a run's config.json, as this version reads it (as_tod
 def solved_at(rows, threshold=SOLVED_RETURN):
     """(step, wall seconds) of the first iteration whose mean return over the last 100 finished
     episodes reached `threshold`, or None."""
-    for row in rows:
-        if row["episodes"] >= EPISODE_WINDOW and row["return_mean"] >= threshold:
-            return row["global_step"], row["wall_s"]
-    return None
+    return next(((r["global_step"], r["wall_s"]) for r in rows if r["episodes"] >= EPISODE_WINDOW
+                 and r["return_mean"] >= threshold), None)
 
 
 # The signals that stop a run, saving: SIGHUP (a dropped terminal) where the platform has it
@@ -1885,15 +1869,6 @@ def say(*args, file=None, **kw):
     except (OSError, ValueError):
         with contextlib.suppress(OSError):
             setattr(sys, name, open(os.devnull, "w"))
-
-
-def lock_exclusively(f):
-    """Lock the open file f for this process alone, or raise OSError if another holds it."""
-    if fcntl is not None:
-        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    else:
-        warnings.warn("no file lock on this platform: do not run two processes on one run "
-                      "directory", stacklevel=2)
 
 
 @contextlib.contextmanager
@@ -1971,8 +1946,15 @@ def evaluate(model_path, episodes=100, render=None, seed=0):
                   mean_steps=float(length[success].mean()) if success.any() else math.nan,
                   success=success, scene=scene, seed=cfg.seed)
     if render:
-        plot_trajectories(result, render, f"{cfg.scene}, {cfg.algo}, seed {cfg.seed}: "
-                          f"{episodes} episodes, {result['success_rate']:.0%} reach the target")
+        fig, ax = pyplot().subplots(figsize=(5.2, 5.6))
+        draw_paths(ax, result)
+        ax.plot([], [], color="tab:green", label="reached the target")
+        ax.plot([], [], color="tab:purple", label="truncated at MaxStep")
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2, fontsize=7)
+        ax.set_title(f"{cfg.scene}, {cfg.algo}, seed {cfg.seed}: {episodes} episodes, "
+                     f"{result['success_rate']:.0%} reach the target\ndeterministic policy (the "
+                     "mean action)", fontsize=9)
+        save_figure(fig, render, dpi=110)
     return result
 
 
@@ -2076,16 +2058,6 @@ def draw_paths(ax, result):
     draw_scene(ax, result["scene"])
     for p, ok in zip(result["paths"], result["success"]):
         ax.plot(p[:, 0], p[:, 1], lw=0.9, alpha=0.7, color="tab:green" if ok else "tab:purple")
-
-
-def plot_trajectories(result, path, title):
-    fig, ax = pyplot().subplots(figsize=(5.2, 5.6))
-    draw_paths(ax, result)
-    ax.plot([], [], color="tab:green", label="reached the target")
-    ax.plot([], [], color="tab:purple", label="truncated at MaxStep")
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2, fontsize=7)
-    ax.set_title(title + "\ndeterministic policy (the mean action)", fontsize=9)
-    save_figure(fig, path, dpi=110)
 
 
 def record_episodes(model_path, episodes=1, seed=0):
@@ -2577,12 +2549,12 @@ def improvement(x, y):
     return np.mean((x < y) + 0.5 * (x == y), axis=(-2, -1))
 
 
-def bootstrap(statistic, *arms, draws=4000, seed=0):
+def bootstrap(statistic, *arms, draws=4000, seed=0, method="linear"):
     """statistic(*arms) and its 95 % percentile-bootstrap interval, the runs of each arm
-    resampled within it: (value, low, high)."""
+    resampled within it: (value, low, high). `method`: np.percentile's."""
     rng = np.random.default_rng(seed)
     resampled = [rng.choice(np.asarray(a, dtype=float), (draws, len(a))) for a in arms]
-    low, high = np.percentile(statistic(*resampled), [2.5, 97.5])
+    low, high = np.percentile(statistic(*resampled), [2.5, 97.5], method=method)
     return float(statistic(*map(np.asarray, arms))), float(low), float(high)
 
 
@@ -2600,15 +2572,6 @@ def wilson(k, n, z=1.96):
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def bootstrap_median(values, draws=4000, seed=0):
-    """The median and a 95 % percentile-bootstrap interval of it, resampling the seeds (inf
-    for a seed that never got there): (median, low, high)."""
-    values = np.asarray(values, dtype=float)
-    medians = np.median(np.random.default_rng(seed).choice(values, (draws, len(values))), 1)
-    return (float(np.median(values)),   # inverted_cdf: an order statistic, even among infs
-            *map(float, np.percentile(medians, [2.5, 97.5], method="inverted_cdf")))
-
-
 def results_markdown(table):
     """The README's results table from compare()'s rows. The median counts every seed, one
     that never got there as later than any (so it is "-" once half the seeds failed); the
@@ -2621,7 +2584,9 @@ def results_markdown(table):
         mega = lambda x: f"{x / 1e6:.2f}M" if math.isfinite(x) else f">{r['budget'] / 1e6:g}M"
         got = [x[0] for x in r["solved"] if x]
         low, high = wilson(len(got), r["seeds"])
-        median, m_low, m_high = bootstrap_median(got + [math.inf] * (r["seeds"] - len(got)))
+        # the median's interval, seeds resampled; inverted_cdf: an order statistic, even among infs
+        median, m_low, m_high = bootstrap(lambda a: np.median(a, -1), got + [math.inf] * (
+            r["seeds"] - len(got)), method="inverted_cdf")
         steps = f"{mega(median)} ({mega(m_low)} to {mega(m_high)})" if got else \
             f"- (none within {r['budget'] / 1e6:g}M)"
         paper = f"{r['paper'] / 1e6:.2f}M" if r.get("paper") else "not within 1M" if \
@@ -2634,10 +2599,8 @@ def results_markdown(table):
         count = f"{len(got)}/{r['seeds']} ({low:.0%}-{high:.0%})" if r.get("reach", True) else \
             f"out of reach at this period: {len(got)}/{r['seeds']}"   # not a learning failure
         area = "{:.2f} ({:.2f} to {:.2f})".format(*bootstrap(lambda a: a.mean(-1), r["area"]))
-        lines.append(f"| {r['scene']} | {algo} | {count} | {steps} | {paper} | {area} | "
-                     f"{r['fell']} | "
-                     f"{final[0]} | {final[1]} | "
-                     f"{r['success']:.0%} | {r['random']:.0%} |")
+        lines.append(f"| {r['scene']} | {algo} | {count} | {steps} | {paper} | {area} | {r['fell']}"
+                     f" | {final[0]} | {final[1]} | {r['success']:.0%} | {r['random']:.0%} |")
     return "\n".join(lines) + "\n"
 
 

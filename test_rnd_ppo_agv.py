@@ -1959,10 +1959,12 @@ def test_intervals_are_wilson_s_and_a_bootstrap_of_the_median():
     # 0.0179-0.4042, 8/10 -> 0.4902-0.9433)
     for k, n, low, high in ((0, 10, 0.0, 0.2775), (1, 10, 0.0179, 0.4042), (8, 10, 0.4902, 0.9433)):
         np.testing.assert_allclose(agv.wilson(k, n), (low, high), atol=1e-4)
-    median, low, high = agv.bootstrap_median([1.0, 2.0, 3.0, 4.0, 5.0])
+    bootstrap_median = lambda values: agv.bootstrap(lambda a: np.median(a, -1), values,
+                                                    method="inverted_cdf")   # results_markdown's
+    median, low, high = bootstrap_median([1.0, 2.0, 3.0, 4.0, 5.0])
     assert median == 3.0 and 1.0 <= low < 3.0 < high <= 5.0
-    assert agv.bootstrap_median([7.0] * 5) == (7.0, 7.0, 7.0)   # no spread, no interval
-    assert agv.bootstrap_median([1.0, math.inf, math.inf])[0] == math.inf
+    assert bootstrap_median([7.0] * 5) == (7.0, 7.0, 7.0)   # no spread, no interval
+    assert bootstrap_median([1.0, math.inf, math.inf])[0] == math.inf
 
 
 def test_solved_is_the_first_return_of_4_8_over_a_full_window_of_100_episodes():
