@@ -1319,9 +1319,8 @@ def box_distance(point, box):   # from a point (x, z) to an axis-aligned box (0 
 # =============================================================================================
 # Just shuttling the bookkeeping away from train(), as nanoGPT does.
 
-METRICS = ("global_step", "wall_s", "sps", "return_mean", "ep_len_mean", "success_rate",
-           "episodes", "r_i_mean", "policy_loss", "value_loss", "rnd_loss", "entropy",
-           "approx_kl", "lr",
+METRICS = ("global_step", "wall_s", "sps", "return_mean", "ep_len_mean", "success_rate", "episodes",
+           "r_i_mean", "policy_loss", "value_loss", "rnd_loss", "entropy", "approx_kl", "lr",
            # the diagnosis of a run (figures/research.md, How a run fails): the share of sampled
            # action values the env clips, the policy's mean |mu| and std, what each reward
            # normaliser divides by, the iteration's largest |r_e_hat| and |r_i_hat|, and the
@@ -1392,9 +1391,8 @@ def metrics_of(record, cfg):
                         record["r_i_counted"]).mean()), policy_loss=last["policy_loss"].item(),
         value_loss=last["value_loss"].item(), rnd_loss=record["rnd_losses"][-1].item()
         if record["rnd_losses"] else math.nan, entropy=last["entropy"].item(),
-        approx_kl=float(np.mean(kls)), lr=record["lr"],
+        approx_kl=float(np.mean(kls)), lr=record["lr"], std=record["std"].mean().item(),
         clip_frac=float((np.abs(record["a"]) > 1).mean()), mu_abs=record["mu"].abs().mean().item(),
-        std=record["std"].mean().item(),
         r_e_scale=float(state["r_e_norm"].scale) if cfg.norm_r_e else 1.0,
         r_i_scale=float(state["r_i_norm"].scale) if cfg.algo in RND_ALGOS else math.nan,
         r_e_hat_max=float(np.abs(record["r_e_hat"]).max()),
@@ -1429,10 +1427,9 @@ class RunFiles(contextlib.AbstractContextManager):
                 raise RunError(f"{path} is not a file; move it out of the way")
         held = [] if overwrite and resume is None else read_metrics(self.metrics)
         if resume is None and (held or os.path.exists(model)) and not overwrite:
-            go_on = f"continue it with --resume {model}, or " if os.path.exists(model) else \
-                "it has no model.pt to continue from; "
-            raise RunError(f"{self.out} already holds a run; {go_on}start it again with "
-                           "--overwrite")
+            raise RunError(f"{self.out} already holds a run; " + (
+                f"continue it with --resume {model}, or " if os.path.exists(model) else
+                "it has no model.pt to continue from; ") + "start it again with --overwrite")
         scene = scene_from_dict(ckpt["scene"]) if ckpt else get_scene(self.cfg.scene)
         # in a dynamic scene, each target spot's success rate in the same window (which target a
         # run misses, and since when)
@@ -1470,11 +1467,8 @@ class RunFiles(contextlib.AbstractContextManager):
             raise RunError(f"cannot make the run directory {self.out!r} or write in it: "
                            f"{e.strerror}") from None
         try:   # for this process alone, or OSError if another holds it
-            if fcntl is None:
-                warnings.warn("no file lock on this platform: do not run two processes on one "
-                              "run directory")
-            else:
-                fcntl.flock(self.lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(self.lock, fcntl.LOCK_EX | fcntl.LOCK_NB) if fcntl else warnings.warn(
+                "no file lock on this platform: do not run two processes on one run directory")
         except OSError:
             other = "?"
             with contextlib.suppress(OSError):   # Windows: the locked byte cannot be read
@@ -1484,8 +1478,7 @@ class RunFiles(contextlib.AbstractContextManager):
             raise RunError(f"{self.out} is being written by another process (pid {other}); "
                            "wait for it to end, or stop it") from None
         self.lock.truncate(0)
-        self.lock.write(str(os.getpid()))
-        self.lock.flush()
+        print(os.getpid(), end="", file=self.lock, flush=True)
 
     def check_own_run(self, resume, ckpt, held, config):
         """A checkpoint goes on only in its own run (own_run_problem), and only short of
@@ -1565,12 +1558,10 @@ class RunFiles(contextlib.AbstractContextManager):
     def checkpoint(self, state, global_step, wall_s):
         """model.pt's content, as a copy that training will not change: only tensors, numbers,
         strings, lists and dicts (weights_only), the parts' tensors cloned."""
-        ckpt = {name: cloned(state_of(state[name])) for name in PARTS}
-        ckpt.update(global_step=global_step, wall_s=wall_s, episodes=list(map(list, self.episodes)),
-                    rng=state["rng"].bit_generator.state,
-                    arena_rng=state["arena"].rng.bit_generator.state,
-                    torch_rng=torch.get_rng_state(), **self.settings)
-        return ckpt
+        return dict({name: cloned(state_of(state[name])) for name in PARTS},
+                    global_step=global_step, wall_s=wall_s, episodes=list(map(list, self.episodes)),
+                    rng=state["rng"].bit_generator.state, torch_rng=torch.get_rng_state(),
+                    arena_rng=state["arena"].rng.bit_generator.state, **self.settings)
 
     def save(self, path):
         buffer = io.BytesIO()   # torch.save on a full disk says "unexpected pos"; f.write says
@@ -1610,7 +1601,6 @@ class RunFiles(contextlib.AbstractContextManager):
             ) from None
         if kind is not None and issubclass(kind, KeyboardInterrupt):   # a second signal
             raise Interrupted(self.how_to_continue(), self.stop["now"] or signal.SIGINT) from None
-        return False
 
 
 FREE_SETTINGS = {"total_timesteps", "device", "torch_threads", "out"}   # a resume may change
@@ -1639,7 +1629,6 @@ def own_run_problem(out, model, ckpt, rows, on_disk):
         return (f"is at step {step:,}, but its run went on to step {ahead:,} ({own}): "
                 "resuming would drop what came after; copy it into a new directory to branch "
                 "off there")
-    return None
 
 
 def state_of(part):
@@ -1668,15 +1657,12 @@ def load_state(part, state):
             raise ValueError(f"{tuple(state['ret'].shape)} returns, not {part.ret.shape}")
         part.ret = state["ret"].numpy()
         load_state(part.rms, state["rms"])
-    elif isinstance(part, torch.optim.Optimizer):
-        params = part.param_groups[0]["params"]
-        moments = state["state"].values()
-        if len(moments) not in (0, len(params)) or any(
-                m[k].shape != p.shape for m, p in zip(moments, params)
-                for k in ("exp_avg", "exp_avg_sq")):
-            raise ValueError("its moments have other shapes than the parameters")
-        part.load_state_dict(state)
     else:
+        if isinstance(part, torch.optim.Optimizer):
+            params, moments = part.param_groups[0]["params"], state["state"].values()
+            if len(moments) not in (0, len(params)) or any(m[k].shape != p.shape for m, p in zip(
+                    moments, params) for k in ("exp_avg", "exp_avg_sq")):
+                raise ValueError("its moments have other shapes than the parameters")
         part.load_state_dict(state)
 
 
@@ -2337,8 +2323,7 @@ def evaluation(out, episodes=100):
     """The deterministic policy's success rate over `episodes`, kept in eval.json beside
     model.pt with the step of the model it rates (evaluated again when model.pt moves on)."""
     path, model = os.path.join(out, "eval.json"), snapshot_path(out, 100)
-    step = load_checkpoint(model)["global_step"]
-    saved = {}
+    step, saved = load_checkpoint(model)["global_step"], {}
     with contextlib.suppress(OSError, RunError):   # none yet, or damaged: it is only a cache
         saved = read_json(path)
     if saved.get("global_step") != step or saved.get("episodes") != episodes:
@@ -2396,10 +2381,9 @@ def run_all(cfgs, jobs):
     all of it: each run saves, the queued ones do not start. Raises RunError, or Interrupted,
     naming the runs that did not finish, if any did not."""
     context = multiprocessing.get_context("spawn")   # fresh processes: no torch state shared
-    stop, begin, unfinished, signals = context.Event(), time.perf_counter(), [], []
+    stop, begin, unfinished, signals, workers = context.Event(), time.perf_counter(), [], [], []
     pool = ProcessPoolExecutor(jobs, context, initializer=study_worker,
                                initargs=(stop, os.getpid()))
-    workers = []   # the pool's processes, once the first submit has started them
 
     def stop_all(again=False):   # the first time each run saves after its iteration; again:
         stop.set()               # at once, the last finished iteration saved
@@ -2416,7 +2400,7 @@ def run_all(cfgs, jobs):
     previous, futures = {s: signal.signal(s, on_signal) for s in STOP_SIGNALS}, {}
     try:
         futures = {pool.submit(study_job, cfg, get_scene(cfg.scene)): cfg for cfg in cfgs}
-        workers += pool._processes.values()
+        workers += pool._processes.values()   # the pool's processes, started by the first submit
         pending, k, deadline = set(futures), 0, math.inf
         while pending:
             finished, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
@@ -2435,10 +2419,9 @@ def run_all(cfgs, jobs):
                         stop_all()                                       # stopped: so is all
                     continue
                 eta = (time.perf_counter() - begin) / k * (len(cfgs) - k)
-                got = f"reached {SOLVED_RETURN} at step {solved[0]:,}" if solved else \
-                    f"did not reach {SOLVED_RETURN}"
-                say(f"[{k}/{len(cfgs)} done] {cfg.scene} {cfg.algo} seed {cfg.seed}: {got}, "
-                    f"{wall:.0f} s | ETA {eta / 60:.1f} min")
+                say(f"[{k}/{len(cfgs)} done] {cfg.scene} {cfg.algo} seed {cfg.seed}: " + (
+                    f"reached {SOLVED_RETURN} at step {solved[0]:,}" if solved else
+                    f"did not reach {SOLVED_RETURN}") + f", {wall:.0f} s | ETA {eta / 60:.1f} min")
             if stop.is_set() and deadline == math.inf:
                 deadline = time.perf_counter() + STUDY_GRACE
             if time.perf_counter() > deadline:   # a run that has not saved by now: ended
@@ -2674,12 +2657,9 @@ def profile_shares(cfg):
     table = pstats.Stats(profiler).stats   # (file, line, name): (.., cumtime, {caller: ..})
     total = max(entry[3] for entry in table.values())   # run()'s own cumtime: all of it
     key = lambda f: (f.__code__.co_filename, f.__code__.co_firstlineno, f.__code__.co_name)
-    shares = {}
-    for phase, (f, *caller) in PHASES.items():
-        entry = table.get(key(f), (0, 0, 0, 0.0, {}))
-        cumtime = entry[4].get(key(caller[0]), (0, 0, 0, 0.0))[3] if caller else entry[3]
-        shares[phase] = cumtime / total
-    return shares
+    entry = lambda f: table.get(key(f), (0, 0, 0, 0.0, {}))   # f's, or nothing if never called
+    return {phase: (entry(f)[4].get(key(caller[0]), (0, 0, 0, 0.0)) if caller else entry(f))[3]
+            / total for phase, (f, *caller) in PHASES.items()}   # [3]: the cumtime
 
 
 def benchmark(cfg, train_steps=51_200):
