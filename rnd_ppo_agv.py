@@ -1294,8 +1294,7 @@ def reachable_cells(scene, res=0.1):
     pad = np.pad(free, 1)   # False beyond the grid
     steps = [(di, dj, shifted(pad, di, 0) & shifted(pad, 0, dj) & free)
              for di in (-1, 0, 1) for dj in (-1, 0, 1) if di or dj]
-    moves = np.full(x.shape, -1)
-    reach = np.zeros_like(free)
+    moves, reach = np.full(x.shape, -1), np.zeros_like(free)
     reach[tuple(np.minimum(((np.array(scene.start) + h) / res).astype(int), n - 1))] = True
     for k in range(n * n):   # grow by one move, until nothing new is reached
         moves[reach & (moves < 0)] = k
