@@ -1137,12 +1137,10 @@ def validate(cfg, scene=None):
                             f"got {value:g}")
     if problems:
         raise ValueError("invalid settings:\n  " + "\n  ".join(problems))
-    for name, (low, high) in LIMITS.items():
-        value = getattr(cfg, name)
-        if not (low <= value and (high is None or value <= high)):
-            problems.append(f"{name} must be at least {low}, got {value}" if high is None else
-                            f"{name} must lie in [{low}, {'2^63-1' if name == 'seed' else high}]"
-                            f", got {value}")
+    problems += [f"{name} must be at least {low}, got {value}" if high is None else
+                 f"{name} must lie in [{low}, {'2^63-1' if name == 'seed' else high}], got {value}"
+                 for name, (low, high) in LIMITS.items() for value in [getattr(cfg, name)]
+                 if not low <= value <= (math.inf if high is None else high)]
     if not problems and bytes_needed(cfg) > MAX_BYTES:
         problems.append(f"these sizes (hidden {cfg.hidden} x {cfg.layers}, rnd_hidden "
                         f"{cfg.rnd_hidden}, rnd_k {cfg.rnd_k}, num_envs {cfg.num_envs} x "
@@ -1300,8 +1298,7 @@ def reachable_cells(scene, res=0.1):
     pad = np.pad(free, 1)   # False beyond the grid
     steps = [(di, dj, shifted(pad, di, 0) & shifted(pad, 0, dj) & free)
              for di in (-1, 0, 1) for dj in (-1, 0, 1) if di or dj]
-    moves = np.full(x.shape, -1)
-    reach = np.zeros_like(free)
+    moves, reach = np.full(x.shape, -1), np.zeros_like(free)
     reach[tuple(np.minimum(((np.array(scene.start) + h) / res).astype(int), n - 1))] = True
     for k in range(n * n):   # grow by one move, until nothing new is reached
         moves[reach & (moves < 0)] = k
@@ -1325,9 +1322,8 @@ def box_distance(point, box):   # from a point (x, z) to an axis-aligned box (0 
 # =============================================================================================
 # Just shuttling the bookkeeping away from train(), as nanoGPT does.
 
-METRICS = ("global_step", "wall_s", "sps", "return_mean", "ep_len_mean", "success_rate",
-           "episodes", "r_i_mean", "policy_loss", "value_loss", "rnd_loss", "entropy",
-           "approx_kl", "lr",
+METRICS = ("global_step", "wall_s", "sps", "return_mean", "ep_len_mean", "success_rate", "episodes",
+           "r_i_mean", "policy_loss", "value_loss", "rnd_loss", "entropy", "approx_kl", "lr",
            # the diagnosis of a run (figures/research.md, How a run fails): the share of sampled
            # action values the env clips, the policy's mean |mu| and std, what each reward
            # normaliser divides by, the iteration's largest |r_e_hat| and |r_i_hat|, and the
@@ -1364,7 +1360,12 @@ def run(cfg, resume=None, overwrite=False, quiet=False):
     under the lock: a second process cannot go on from a step the first has moved past."""
     if resume:   # a bad checkpoint is refused before anything is written, then read again
         validate(cfg, scene_from_dict(load_checkpoint(resume, fit=True)["scene"]))
-        cfg = dataclasses.replace(cfg, out=resume_dir(cfg, resume))
+        # it goes on where model.pt really lies, through any link (no link makes one run write
+        where = os.path.dirname(os.path.realpath(resume))   # into another run's files)
+        if cfg.out and os.path.realpath(cfg.out) != where:
+            raise ValueError(f"--resume goes on in {where!r}, where its model.pt lies; "
+                             f"drop --out {cfg.out!r}")
+        cfg = dataclasses.replace(cfg, out=where)
     else:
         validate(cfg)
     files = RunFiles(cfg, quiet)
@@ -1385,18 +1386,16 @@ def run(cfg, resume=None, overwrite=False, quiet=False):
 
 def metrics_of(record, cfg):
     """The metrics.csv columns of one iteration's record, but for the episode statistics."""
-    state, last, kls = record["state"], record["updates"][-1][-1], []
-    for step in record["updates"][-1]:   # approximate KL (joschu.net/blog/kl-approx.html)
-        log_ratio = step["logp"] - step["logp_old"]
-        kls.append(((log_ratio.exp() - 1) - log_ratio).mean().item())
+    state, last = record["state"], record["updates"][-1][-1]
+    kls = [((r.exp() - 1) - r).mean().item()   # approximate KL (joschu.net/blog/kl-approx.html)
+           for r in (s["logp"] - s["logp_old"] for s in record["updates"][-1])]
     return dict(
         r_i_mean=float((record["r_i"] if record["r_i_counted"] is None else
                         record["r_i_counted"]).mean()), policy_loss=last["policy_loss"].item(),
         value_loss=last["value_loss"].item(), rnd_loss=record["rnd_losses"][-1].item()
         if record["rnd_losses"] else math.nan, entropy=last["entropy"].item(),
-        approx_kl=float(np.mean(kls)), lr=record["lr"],
+        approx_kl=float(np.mean(kls)), lr=record["lr"], std=record["std"].mean().item(),
         clip_frac=float((np.abs(record["a"]) > 1).mean()), mu_abs=record["mu"].abs().mean().item(),
-        std=record["std"].mean().item(),
         r_e_scale=float(state["r_e_norm"].scale) if cfg.norm_r_e else 1.0,
         r_i_scale=float(state["r_i_norm"].scale) if cfg.algo in RND_ALGOS else math.nan,
         r_e_hat_max=float(np.abs(record["r_e_hat"]).max()),
@@ -1408,19 +1407,7 @@ def explained_variance(ret, v):   # 1: a perfect critic; 0: no better than the m
     return float(1 - np.var(ret - v) / max(np.var(ret), 1e-12))
 
 
-def check_finite(record, step):
-    """A NaN or inf in a loss of the iteration that started at `step` stops training."""
-    steps = [s for epoch in record["updates"] for s in epoch]
-    for name, losses in (("RND loss", record["rnd_losses"]),
-                         ("policy loss", [s["policy_loss"] for s in steps]),
-                         ("value loss", [s["value_loss"] for s in steps])):
-        for loss in losses:
-            if not math.isfinite(loss.item()):
-                raise FloatingPointError(f"{name} is {loss.item()} at step {step:,}; "
-                                         "training stopped.")
-
-
-class RunFiles:
+class RunFiles(contextlib.AbstractContextManager):
     """Everything run() writes, in run_dir(cfg): config.json at the start, a metrics.csv row
     per iteration, model.pt every CHECKPOINT_EVERY iterations and on leaving the `with` block
     (the end, a signal, a NaN), model_25pct.pt ... at 25 % ... of training, curves.png."""
@@ -1443,12 +1430,14 @@ class RunFiles:
                 raise RunError(f"{path} is not a file; move it out of the way")
         held = [] if overwrite and resume is None else read_metrics(self.metrics)
         if resume is None and (held or os.path.exists(model)) and not overwrite:
-            go_on = f"continue it with --resume {model}, or " if os.path.exists(model) else \
-                "it has no model.pt to continue from; "
-            raise RunError(f"{self.out} already holds a run; {go_on}start it again with "
-                           "--overwrite")
+            raise RunError(f"{self.out} already holds a run; " + (
+                f"continue it with --resume {model}, or " if os.path.exists(model) else
+                "it has no model.pt to continue from; ") + "start it again with --overwrite")
         scene = scene_from_dict(ckpt["scene"]) if ckpt else get_scene(self.cfg.scene)
-        self.columns = metrics_columns(scene)
+        # in a dynamic scene, each target spot's success rate in the same window (which target a
+        # run misses, and since when)
+        self.columns = METRICS + tuple(f"success_spot{k}" for k in range(len(scene.targets))
+                                       if len(scene.targets) > 1)
         self.settings = dict(config=dataclasses.asdict(self.cfg), scene=json.loads(json.dumps(
             dataclasses.asdict(scene))))   # the scene's tuples as lists
         if ckpt is not None:
@@ -1480,8 +1469,9 @@ class RunFiles:
         except OSError as e:
             raise RunError(f"cannot make the run directory {self.out!r} or write in it: "
                            f"{e.strerror}") from None
-        try:
-            lock_exclusively(self.lock)
+        try:   # for this process alone, or OSError if another holds it
+            fcntl.flock(self.lock, fcntl.LOCK_EX | fcntl.LOCK_NB) if fcntl else warnings.warn(
+                "no file lock on this platform: do not run two processes on one run directory")
         except OSError:
             other = "?"
             with contextlib.suppress(OSError):   # Windows: the locked byte cannot be read
@@ -1491,8 +1481,7 @@ class RunFiles:
             raise RunError(f"{self.out} is being written by another process (pid {other}); "
                            "wait for it to end, or stop it") from None
         self.lock.truncate(0)
-        self.lock.write(str(os.getpid()))
-        self.lock.flush()
+        print(os.getpid(), end="", file=self.lock, flush=True)
 
     def check_own_run(self, resume, ckpt, held, config):
         """A checkpoint goes on only in its own run (own_run_problem), and only short of
@@ -1525,7 +1514,15 @@ class RunFiles:
     def log(self, record):
         """One iteration done: a metrics row, a progress line, checkpoints when due."""
         global_step, total = record["global_step"], self.cfg.total_timesteps
-        check_finite(record, self.step)
+        # a NaN or inf in a loss of the iteration that started at self.step stops training
+        steps = [s for epoch in record["updates"] for s in epoch]
+        for name, losses in (("RND loss", record["rnd_losses"]),
+                             ("policy loss", [s["policy_loss"] for s in steps]),
+                             ("value loss", [s["value_loss"] for s in steps])):
+            for loss in losses:
+                if not math.isfinite(loss.item()):
+                    raise FloatingPointError(f"{name} is {loss.item()} at step {self.step:,}; "
+                                             "training stopped.")
         self.episodes.extend(record["episodes"])
         elapsed = time.perf_counter() - self.t0
         ep = np.array(self.episodes, dtype=float).reshape(-1, 4)
@@ -1564,12 +1561,10 @@ class RunFiles:
     def checkpoint(self, state, global_step, wall_s):
         """model.pt's content, as a copy that training will not change: only tensors, numbers,
         strings, lists and dicts (weights_only), the parts' tensors cloned."""
-        ckpt = {name: cloned(state_of(state[name])) for name in PARTS}
-        ckpt.update(global_step=global_step, wall_s=wall_s, episodes=list(map(list, self.episodes)),
-                    rng=state["rng"].bit_generator.state,
-                    arena_rng=state["arena"].rng.bit_generator.state,
-                    torch_rng=torch.get_rng_state(), **self.settings)
-        return ckpt
+        return dict({name: cloned(state_of(state[name])) for name in PARTS},
+                    global_step=global_step, wall_s=wall_s, episodes=list(map(list, self.episodes)),
+                    rng=state["rng"].bit_generator.state, torch_rng=torch.get_rng_state(),
+                    arena_rng=state["arena"].rng.bit_generator.state, **self.settings)
 
     def save(self, path):
         buffer = io.BytesIO()   # torch.save on a full disk says "unexpected pos"; f.write says
@@ -1582,9 +1577,6 @@ class RunFiles:
         model = snapshot_path(self.out, 100)
         return (f"{model} holds step {self.last_good['global_step']:,}; continue with: "
                 f"python rnd_ppo_agv.py --resume {shlex.quote(model)}")
-
-    def __enter__(self):
-        return self
 
     def __exit__(self, kind, error, traceback):
         """Leaving run()'s loop, whatever happened: the last finished iteration saved, with its
@@ -1612,7 +1604,6 @@ class RunFiles:
             ) from None
         if kind is not None and issubclass(kind, KeyboardInterrupt):   # a second signal
             raise Interrupted(self.how_to_continue(), self.stop["now"] or signal.SIGINT) from None
-        return False
 
 
 FREE_SETTINGS = {"total_timesteps", "device", "torch_threads", "out"}   # a resume may change
@@ -1641,7 +1632,6 @@ def own_run_problem(out, model, ckpt, rows, on_disk):
         return (f"is at step {step:,}, but its run went on to step {ahead:,} ({own}): "
                 "resuming would drop what came after; copy it into a new directory to branch "
                 "off there")
-    return None
 
 
 def state_of(part):
@@ -1670,15 +1660,12 @@ def load_state(part, state):
             raise ValueError(f"{tuple(state['ret'].shape)} returns, not {part.ret.shape}")
         part.ret = state["ret"].numpy()
         load_state(part.rms, state["rms"])
-    elif isinstance(part, torch.optim.Optimizer):
-        params = part.param_groups[0]["params"]
-        moments = state["state"].values()
-        if len(moments) not in (0, len(params)) or any(
-                m[k].shape != p.shape for m, p in zip(moments, params)
-                for k in ("exp_avg", "exp_avg_sq")):
-            raise ValueError("its moments have other shapes than the parameters")
-        part.load_state_dict(state)
     else:
+        if isinstance(part, torch.optim.Optimizer):
+            params, moments = part.param_groups[0]["params"], state["state"].values()
+            if len(moments) not in (0, len(params)) or any(m[k].shape != p.shape for m, p in zip(
+                    moments, params) for k in ("exp_avg", "exp_avg_sq")):
+                raise ValueError("its moments have other shapes than the parameters")
         part.load_state_dict(state)
 
 
@@ -1736,6 +1723,8 @@ SINCE = {"episodic_cell": 0.0, "decision_period": 5}
 def as_today(saved):   # a saved config as this version reads it: SINCE, and OLD_MODES' modes
     return {**SINCE, **saved, **{k: OLD_MODES[k][v] for k, v in saved.items()
                                  if k in OLD_MODES and isinstance(v, bool)}}
+
+
 CHECKPOINT_KEYS = dict(config=dict, scene=dict, global_step=int, wall_s=(int, float),
                        episodes=list, rng=dict, arena_rng=dict, torch_rng=torch.Tensor,
                        **dict.fromkeys(PARTS, dict))
@@ -1785,12 +1774,11 @@ def load_checkpoint(path, device="cpu", fit=False):
             raise RunError(f"{path} was written by an older version of rnd_ppo_agv.py (its Adam "
                            "state is that version's own): evaluate it here, resume it there")
         agent, rnd = make_networks(cfg)
-        parts = dict(agent=agent, rnd=rnd, opt=torch.optim.Adam(agent.parameters()),
-                     rnd_opt=torch.optim.Adam(rnd.f_hat.parameters()),
-                     obs_norm=RunningMeanStd(OBS_DIM),
-                     r_e_norm=RewardNormaliser(cfg.num_envs, 0.0),
-                     r_i_norm=RewardNormaliser(cfg.num_envs, 0.0))
-        for name, part in parts.items():
+        for name, part in dict(agent=agent, rnd=rnd, opt=torch.optim.Adam(agent.parameters()),
+                               rnd_opt=torch.optim.Adam(rnd.f_hat.parameters()),
+                               obs_norm=RunningMeanStd(OBS_DIM),
+                               r_e_norm=RewardNormaliser(cfg.num_envs, 0.0),
+                               r_i_norm=RewardNormaliser(cfg.num_envs, 0.0)).items():
             load_part(part, ckpt, name, path)
     return ckpt
 
@@ -1805,23 +1793,6 @@ def load_part(part, ckpt, name, path):
 
 def first_line(error):   # the gist of an error message: its first sentence
     return (str(error).strip().splitlines() or [type(error).__name__])[0].split(". ")[0]
-
-
-def resume_dir(cfg, resume):
-    """The directory a resumed run goes on in: the one its model.pt really lies in, through
-    any link, so that a link never makes one run write into another run's files."""
-    where = os.path.dirname(os.path.realpath(resume))
-    if cfg.out and os.path.realpath(cfg.out) != where:
-        raise ValueError(f"--resume goes on in {where!r}, where its model.pt lies; "
-                         f"drop --out {cfg.out!r}")
-    return where
-
-
-def metrics_columns(scene):
-    """METRICS, and in a dynamic scene each target spot's success rate in the same window
-    (success_spot0, ...: which target a run misses, and since when)."""
-    return METRICS + tuple(f"success_spot{k}" for k in range(len(scene.targets)) if
-                           len(scene.targets) > 1)
 
 
 def metrics_line(row, columns=METRICS):
@@ -1869,10 +1840,8 @@ def read_config(path):   # a run's config.json, as this version reads it (as_tod
 def solved_at(rows, threshold=SOLVED_RETURN):
     """(step, wall seconds) of the first iteration whose mean return over the last 100 finished
     episodes reached `threshold`, or None."""
-    for row in rows:
-        if row["episodes"] >= EPISODE_WINDOW and row["return_mean"] >= threshold:
-            return row["global_step"], row["wall_s"]
-    return None
+    return next(((r["global_step"], r["wall_s"]) for r in rows if r["episodes"] >= EPISODE_WINDOW
+                 and r["return_mean"] >= threshold), None)
 
 
 # The signals that stop a run, saving: SIGHUP (a dropped terminal) where the platform has it
@@ -1889,15 +1858,6 @@ def say(*args, file=None, **kw):
     except (OSError, ValueError):
         with contextlib.suppress(OSError):
             setattr(sys, name, open(os.devnull, "w"))
-
-
-def lock_exclusively(f):
-    """Lock the open file f for this process alone, or raise OSError if another holds it."""
-    if fcntl is not None:
-        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    else:
-        warnings.warn("no file lock on this platform: do not run two processes on one run "
-                      "directory", stacklevel=2)
 
 
 @contextlib.contextmanager
@@ -1975,8 +1935,15 @@ def evaluate(model_path, episodes=100, render=None, seed=0):
                   mean_steps=float(length[success].mean()) if success.any() else math.nan,
                   success=success, scene=scene, seed=cfg.seed)
     if render:
-        plot_trajectories(result, render, f"{cfg.scene}, {cfg.algo}, seed {cfg.seed}: "
-                          f"{episodes} episodes, {result['success_rate']:.0%} reach the target")
+        fig, ax = pyplot().subplots(figsize=(5.2, 5.6))
+        draw_paths(ax, result)
+        ax.plot([], [], color="tab:green", label="reached the target")
+        ax.plot([], [], color="tab:purple", label="truncated at MaxStep")
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2, fontsize=7)
+        ax.set_title(f"{cfg.scene}, {cfg.algo}, seed {cfg.seed}: {episodes} episodes, "
+                     f"{result['success_rate']:.0%} reach the target\ndeterministic policy (the "
+                     "mean action)", fontsize=9)
+        save_figure(fig, render, dpi=110)
     return result
 
 
@@ -2080,16 +2047,6 @@ def draw_paths(ax, result):
     draw_scene(ax, result["scene"])
     for p, ok in zip(result["paths"], result["success"]):
         ax.plot(p[:, 0], p[:, 1], lw=0.9, alpha=0.7, color="tab:green" if ok else "tab:purple")
-
-
-def plot_trajectories(result, path, title):
-    fig, ax = pyplot().subplots(figsize=(5.2, 5.6))
-    draw_paths(ax, result)
-    ax.plot([], [], color="tab:green", label="reached the target")
-    ax.plot([], [], color="tab:purple", label="truncated at MaxStep")
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2, fontsize=7)
-    ax.set_title(title + "\ndeterministic policy (the mean action)", fontsize=9)
-    save_figure(fig, path, dpi=110)
 
 
 def record_episodes(model_path, episodes=1, seed=0):
@@ -2369,8 +2326,7 @@ def evaluation(out, episodes=100):
     """The deterministic policy's success rate over `episodes`, kept in eval.json beside
     model.pt with the step of the model it rates (evaluated again when model.pt moves on)."""
     path, model = os.path.join(out, "eval.json"), snapshot_path(out, 100)
-    step = load_checkpoint(model)["global_step"]
-    saved = {}
+    step, saved = load_checkpoint(model)["global_step"], {}
     with contextlib.suppress(OSError, RunError):   # none yet, or damaged: it is only a cache
         saved = read_json(path)
     if saved.get("global_step") != step or saved.get("episodes") != episodes:
@@ -2428,10 +2384,9 @@ def run_all(cfgs, jobs):
     all of it: each run saves, the queued ones do not start. Raises RunError, or Interrupted,
     naming the runs that did not finish, if any did not."""
     context = multiprocessing.get_context("spawn")   # fresh processes: no torch state shared
-    stop, begin, unfinished, signals = context.Event(), time.perf_counter(), [], []
+    stop, begin, unfinished, signals, workers = context.Event(), time.perf_counter(), [], [], []
     pool = ProcessPoolExecutor(jobs, context, initializer=study_worker,
                                initargs=(stop, os.getpid()))
-    workers = []   # the pool's processes, once the first submit has started them
 
     def stop_all(again=False):   # the first time each run saves after its iteration; again:
         stop.set()               # at once, the last finished iteration saved
@@ -2448,7 +2403,7 @@ def run_all(cfgs, jobs):
     previous, futures = {s: signal.signal(s, on_signal) for s in STOP_SIGNALS}, {}
     try:
         futures = {pool.submit(study_job, cfg, get_scene(cfg.scene)): cfg for cfg in cfgs}
-        workers += pool._processes.values()
+        workers += pool._processes.values()   # the pool's processes, started by the first submit
         pending, k, deadline = set(futures), 0, math.inf
         while pending:
             finished, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
@@ -2467,10 +2422,9 @@ def run_all(cfgs, jobs):
                         stop_all()                                       # stopped: so is all
                     continue
                 eta = (time.perf_counter() - begin) / k * (len(cfgs) - k)
-                got = f"reached {SOLVED_RETURN} at step {solved[0]:,}" if solved else \
-                    f"did not reach {SOLVED_RETURN}"
-                say(f"[{k}/{len(cfgs)} done] {cfg.scene} {cfg.algo} seed {cfg.seed}: {got}, "
-                    f"{wall:.0f} s | ETA {eta / 60:.1f} min")
+                say(f"[{k}/{len(cfgs)} done] {cfg.scene} {cfg.algo} seed {cfg.seed}: " + (
+                    f"reached {SOLVED_RETURN} at step {solved[0]:,}" if solved else
+                    f"did not reach {SOLVED_RETURN}") + f", {wall:.0f} s | ETA {eta / 60:.1f} min")
             if stop.is_set() and deadline == math.inf:
                 deadline = time.perf_counter() + STUDY_GRACE
             if time.perf_counter() > deadline:   # a run that has not saved by now: ended
@@ -2581,12 +2535,12 @@ def improvement(x, y):
     return np.mean((x < y) + 0.5 * (x == y), axis=(-2, -1))
 
 
-def bootstrap(statistic, *arms, draws=4000, seed=0):
+def bootstrap(statistic, *arms, draws=4000, seed=0, method="linear"):
     """statistic(*arms) and its 95 % percentile-bootstrap interval, the runs of each arm
-    resampled within it: (value, low, high)."""
+    resampled within it: (value, low, high). `method`: np.percentile's."""
     rng = np.random.default_rng(seed)
     resampled = [rng.choice(np.asarray(a, dtype=float), (draws, len(a))) for a in arms]
-    low, high = np.percentile(statistic(*resampled), [2.5, 97.5])
+    low, high = np.percentile(statistic(*resampled), [2.5, 97.5], method=method)
     return float(statistic(*map(np.asarray, arms))), float(low), float(high)
 
 
@@ -2604,15 +2558,6 @@ def wilson(k, n, z=1.96):
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def bootstrap_median(values, draws=4000, seed=0):
-    """The median and a 95 % percentile-bootstrap interval of it, resampling the seeds (inf
-    for a seed that never got there): (median, low, high)."""
-    values = np.asarray(values, dtype=float)
-    medians = np.median(np.random.default_rng(seed).choice(values, (draws, len(values))), 1)
-    return (float(np.median(values)),   # inverted_cdf: an order statistic, even among infs
-            *map(float, np.percentile(medians, [2.5, 97.5], method="inverted_cdf")))
-
-
 def results_markdown(table):
     """The README's results table from compare()'s rows. The median counts every seed, one
     that never got there as later than any (so it is "-" once half the seeds failed); the
@@ -2625,7 +2570,9 @@ def results_markdown(table):
         mega = lambda x: f"{x / 1e6:.2f}M" if math.isfinite(x) else f">{r['budget'] / 1e6:g}M"
         got = [x[0] for x in r["solved"] if x]
         low, high = wilson(len(got), r["seeds"])
-        median, m_low, m_high = bootstrap_median(got + [math.inf] * (r["seeds"] - len(got)))
+        # the median's interval, seeds resampled; inverted_cdf: an order statistic, even among infs
+        median, m_low, m_high = bootstrap(lambda a: np.median(a, -1), got + [math.inf] * (
+            r["seeds"] - len(got)), method="inverted_cdf")
         steps = f"{mega(median)} ({mega(m_low)} to {mega(m_high)})" if got else \
             f"- (none within {r['budget'] / 1e6:g}M)"
         paper = f"{r['paper'] / 1e6:.2f}M" if r.get("paper") else "not within 1M" if \
@@ -2638,10 +2585,8 @@ def results_markdown(table):
         count = f"{len(got)}/{r['seeds']} ({low:.0%}-{high:.0%})" if r.get("reach", True) else \
             f"out of reach at this period: {len(got)}/{r['seeds']}"   # not a learning failure
         area = "{:.2f} ({:.2f} to {:.2f})".format(*bootstrap(lambda a: a.mean(-1), r["area"]))
-        lines.append(f"| {r['scene']} | {algo} | {count} | {steps} | {paper} | {area} | "
-                     f"{r['fell']} | "
-                     f"{final[0]} | {final[1]} | "
-                     f"{r['success']:.0%} | {r['random']:.0%} |")
+        lines.append(f"| {r['scene']} | {algo} | {count} | {steps} | {paper} | {area} | {r['fell']}"
+                     f" | {final[0]} | {final[1]} | {r['success']:.0%} | {r['random']:.0%} |")
     return "\n".join(lines) + "\n"
 
 
@@ -2715,12 +2660,9 @@ def profile_shares(cfg):
     table = pstats.Stats(profiler).stats   # (file, line, name): (.., cumtime, {caller: ..})
     total = max(entry[3] for entry in table.values())   # run()'s own cumtime: all of it
     key = lambda f: (f.__code__.co_filename, f.__code__.co_firstlineno, f.__code__.co_name)
-    shares = {}
-    for phase, (f, *caller) in PHASES.items():
-        entry = table.get(key(f), (0, 0, 0, 0.0, {}))
-        cumtime = entry[4].get(key(caller[0]), (0, 0, 0, 0.0))[3] if caller else entry[3]
-        shares[phase] = cumtime / total
-    return shares
+    entry = lambda f: table.get(key(f), (0, 0, 0, 0.0, {}))   # f's, or nothing if never called
+    return {phase: (entry(f)[4].get(key(caller[0]), (0, 0, 0, 0.0)) if caller else entry(f))[3]
+            / total for phase, (f, *caller) in PHASES.items()}   # [3]: the cumtime
 
 
 def benchmark(cfg, train_steps=51_200):
