@@ -28,6 +28,7 @@ import contextlib
 import cProfile
 import dataclasses
 import errno
+import fnmatch
 import functools
 import glob
 import io
@@ -1334,8 +1335,55 @@ SNAPSHOTS = (25, 50, 75)  # percent of training at which a copy of model.pt is k
 CHECKPOINT_EVERY = 50     # iterations between two writes of model.pt (also at the end)
 PARTS = ("agent", "rnd", "opt", "rnd_opt", "obs_norm", "r_e_norm", "r_i_norm")   # of state
 RUN_FILES = ("config.json", "metrics.csv", "model.pt", "model_*pct.pt", "model_step*.pt",
-             "curves.png", "eval.json", "trajectories.png", "episode.gif", "*.tmp", "*.tmp.gif")
+             "curves.png", "eval.json", "trajectories.png", "episode.gif")   # --eval's last two
 LOCK = "run.lock"   # held by the one process that writes the directory (RunFiles.take_lock)
+
+
+def own_file(name):
+    """Is `name` a file that a run writes (RUN_FILES, run.lock), or one's temporary copy while
+    it is written, <file>.<pid>.tmp (write_atomic; the GIF's <file>.<pid>.tmp.gif)?"""
+    parts = name.split(".")
+    if parts[-1:] == ["tmp"] or parts[-2:] == ["tmp", "gif"]:
+        cut = len(parts) - (1 if parts[-1] == "tmp" else 2)
+        if cut >= 2 and parts[cut - 1].isdigit():
+            name = ".".join(parts[:cut - 1])
+    return name == LOCK or any(fnmatch.fnmatchcase(name, p) for p in RUN_FILES)
+
+
+def step_of(path):   # a checkpoint's step, -1 if it cannot be read
+    with contextlib.suppress(RunError):
+        return load_checkpoint(path)["global_step"]
+    return -1
+
+
+def folder_problem(out, cfg=None):
+    """None if `out` may hold a run: missing, empty, or only a run's own files (own_file) with
+    a run's config.json (with cfg given: one of cfg's settings); else a sentence naming what
+    is there, for a refusal."""
+    if not os.path.isdir(out):
+        return None if not os.path.exists(out) else f"{out} is a file"
+    names = sorted(os.listdir(out))
+    others = [n for n in names if not own_file(n)]
+    folders = [n for n in names if own_file(n) and not os.path.isfile(os.path.join(out, n))]
+    if folders:
+        return f"{os.path.join(out, folders[0])} is not a file; move it out of the way"
+    if others:
+        return (f"{out} holds what no run writes ({', '.join(others[:4])}"
+                f"{', ...' if len(others) > 4 else ''}): a run takes only an empty folder or its own")
+    config = os.path.join(out, "config.json")
+    if not os.path.exists(config):
+        return None
+    try:
+        data = read_json(config)
+        if not {"scene", "algo", "seed"} <= set(data):
+            raise TypeError("it names no scene, algo and seed")
+        saved = Config(**as_today(data))
+    except (RunError, TypeError) as e:
+        return f"{config} is not a run's settings ({first_line(e)}): move it away"
+    differ = [f"{f.name} {getattr(saved, f.name)!r}, not {getattr(cfg, f.name)!r}"
+              for f in dataclasses.fields(Config) if cfg is not None and getattr(saved, f.name)
+              != getattr(cfg, f.name) and f.name not in FREE_SETTINGS - {"total_timesteps"}]
+    return differ and f"{out} holds a run with other settings: {', '.join(differ)}" or None
 
 
 class RunError(Exception):
@@ -1368,6 +1416,9 @@ def run(cfg, resume=None, overwrite=False, quiet=False):
         cfg = dataclasses.replace(cfg, out=where)
     else:
         validate(cfg)
+        problem = folder_problem(run_dir(cfg))   # refused before the lock is written, too
+        if problem:
+            raise RunError(problem)
     files = RunFiles(cfg, quiet)
     with deferred_signals(files.stop), files:   # leaving saves model.pt, unlocks the directory
         files.take_lock()
@@ -1428,11 +1479,18 @@ class RunFiles(contextlib.AbstractContextManager):
         for path in (self.metrics, config):
             if os.path.exists(path) and not os.path.isfile(path):
                 raise RunError(f"{path} is not a file; move it out of the way")
+        problem = folder_problem(self.out) if resume is None else None
+        if problem:   # only a run writes a run folder, and only its own files
+            raise RunError(problem)
         held = [] if overwrite and resume is None else read_metrics(self.metrics)
-        if resume is None and (held or os.path.exists(model)) and not overwrite:
+        saved = [] if resume or overwrite else glob.glob(os.path.join(glob.escape(self.out),
+                                                                     "model*.pt"))
+        if resume is None and (held or saved) and not overwrite:
+            latest = model if os.path.exists(model) else max(saved, key=step_of, default=None)
             raise RunError(f"{self.out} already holds a run; " + (
-                f"continue it with --resume {model}, or " if os.path.exists(model) else
-                "it has no model.pt to continue from; ") + "start it again with --overwrite")
+                f"continue it with --resume {shlex.quote(latest)} (--overwrite would delete it)"
+                if latest else "it has no checkpoint to continue from: --overwrite starts it "
+                "again"))
         scene = scene_from_dict(ckpt["scene"]) if ckpt else get_scene(self.cfg.scene)
         # in a dynamic scene, each target spot's success rate in the same window (which target a
         # run misses, and since when)
@@ -1443,10 +1501,11 @@ class RunFiles(contextlib.AbstractContextManager):
         if ckpt is not None:
             self.step = self.step0 = ckpt["global_step"]
             self.check_own_run(resume, ckpt, held, config)
-        # eval.json rates a model that now trains on; --overwrite removes the old run entirely
-        for pattern in RUN_FILES if overwrite and resume is None else ("eval.json",):
-            for path in glob.glob(os.path.join(glob.escape(self.out), pattern)):
-                os.remove(path)
+        # eval.json rates a model that now trains on; --overwrite removes the old run's files
+        for name in os.listdir(self.out):
+            if name == "eval.json" or overwrite and resume is None and own_file(name) and \
+                    name != LOCK:
+                os.remove(os.path.join(self.out, name))
         write_atomic(config, lambda f: f.write(json.dumps(dataclasses.asdict(self.cfg),
                                                           indent=2).encode()))
         if ckpt is not None:
@@ -2300,8 +2359,8 @@ def run_status(cfg):
     out = run_dir(cfg)
     model, config = snapshot_path(out, 100), os.path.join(out, "config.json")
     metrics = os.path.join(out, "metrics.csv")
-    if not os.path.exists(model):
-        return "new"
+    if not os.path.exists(model):   # trained afresh only where the folder is this run's
+        return folder_problem(out, cfg) or "new"
     try:
         ckpt, rows = load_checkpoint(model), read_metrics(metrics)
         on_disk = read_config(config) if os.path.isfile(config) else None

@@ -1655,6 +1655,74 @@ def copy_run(src, dst):
     return dst
 
 
+def test_a_run_s_own_files_are_its_names_and_their_temporary_copies_only():
+    for name in ("config.json", "model.pt", "model_50pct.pt", "model_step1024.pt", "run.lock",
+                 "episode.gif", "trajectories.png", "model.pt.4242.tmp", "episode.gif.7.tmp.gif"):
+        assert agv.own_file(name), name
+    for name in ("notes.tmp", "notes.txt", "model.pt.tmp", "config.json.x.tmp", "data"):
+        assert not agv.own_file(name), name
+
+
+def test_a_new_run_takes_only_a_missing_or_empty_folder_or_a_run_s_own(tmp_path, capsys):
+    argv = lambda out, *more: ["--out", str(out), "--quiet", "--total-timesteps", str(64 + 128),
+                               *TINY_FLAGS, *more]
+    user = tmp_path / "proj"   # a user's folder: its config.json is no run's
+    user.mkdir()
+    (user / "config.json").write_text('{"my": 1}')
+    (user / "eval.json").write_text("x")
+    for more in ((), ("--overwrite",)):
+        assert agv.main(argv(user, *more)) == 1
+        assert "config.json is not a run's settings" in one_error_line(capsys)
+        assert files_of(user) == {"config.json": b'{"my": 1}', "eval.json": b"x"}   # no lock
+    run = tmp_path / "run"   # a run's folder, and a user's notes beside it
+    assert agv.main(argv(run)) == 0
+    capsys.readouterr()
+    (run / "notes.tmp").write_text("mine")
+    before = files_of(run)
+    assert agv.main(argv(run, "--overwrite")) == 1
+    assert "holds what no run writes (notes.tmp)" in one_error_line(capsys)
+    assert files_of(run) == before
+    # a run stopped before its first iteration: the same command takes its folder again
+    (run / "notes.tmp").unlink()
+    for name in ("model.pt", "model_25pct.pt", "model_50pct.pt", "model_75pct.pt", "curves.png"):
+        (run / name).unlink(missing_ok=True)
+    (run / "metrics.csv").write_text(agv.metrics_line(None))
+    assert agv.main(argv(run)) == 0
+
+
+def test_the_study_trains_afresh_only_a_folder_that_is_its_own_run(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    cfg = agv.Config(**{**TINY, "total_timesteps": 64 + 128})
+    study = agv.study_runs(cfg, "simple_static", 1)["rnd_ppo"][0]
+    out = tmp_path / study.out
+    assert agv.run_status(study) == "new"   # no folder yet
+    agv.run(dataclasses.replace(study, lr=1e-3), quiet=True)   # another run in its place
+    (out / "model.pt").unlink()
+    assert "holds a run with other settings: lr 0.001, not 0.0003" in agv.run_status(study)
+    for name in list(os.listdir(out)):
+        (out / name).unlink()
+    (out / "config.json").write_text('{"my": 1}')   # a user's file
+    assert "is not a run's settings" in agv.run_status(study)
+    (out / "config.json").unlink()
+    agv.run(study, quiet=True)                      # its own run, model.pt lost: trained again
+    (out / "model.pt").unlink()
+    assert agv.run_status(study) == "new"
+
+
+def test_a_run_with_snapshots_but_no_model_pt_is_told_to_resume_its_latest(finished_run,
+                                                                             tmp_path, capsys):
+    run = copy_run(finished_run, tmp_path / "run")
+    (run / "model.pt").unlink()
+    argv = ["--out", str(run), "--quiet", "--total-timesteps", str(64 + 8 * 128), *TINY_FLAGS]
+    before = files_of(run)
+    assert agv.main(argv) == 1
+    err = one_error_line(capsys)
+    assert f"continue it with --resume {run / 'model_75pct.pt'}" in err
+    assert "(--overwrite would delete it)" in err
+    assert files_of(run) == before
+    assert agv.main(["--resume", str(run / "model_75pct.pt"), "--quiet"]) == 0
+
+
 def test_a_new_run_refuses_a_folder_that_holds_a_run(finished_run, tmp_path, capsys):
     run = copy_run(finished_run, tmp_path / "b")
     before = files_of(run)
