@@ -41,6 +41,7 @@ import shlex
 import signal
 import sys
 import tempfile
+import threading
 import time
 import warnings
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -1573,14 +1574,15 @@ class RunFiles(contextlib.AbstractContextManager):
     def log(self, record):
         """One iteration done: a metrics row, a progress line, checkpoints when due."""
         global_step, total = record["global_step"], self.cfg.total_timesteps
-        # a NaN or inf in a loss of the iteration that started at self.step stops training
+        # a NaN or inf in a loss of the iteration stops training, named by its first step
+        first = global_step - self.cfg.num_envs * self.cfg.num_steps
         steps = [s for epoch in record["updates"] for s in epoch]
         for name, losses in (("RND loss", record["rnd_losses"]),
                              ("policy loss", [s["policy_loss"] for s in steps]),
                              ("value loss", [s["value_loss"] for s in steps])):
             for loss in losses:
                 if not math.isfinite(loss.item()):
-                    raise FloatingPointError(f"{name} is {loss.item()} at step {self.step:,}; "
+                    raise FloatingPointError(f"{name} is {loss.item()} at step {first:,}; "
                                              "training stopped.")
         self.episodes.extend(record["episodes"])
         elapsed = time.perf_counter() - self.t0
@@ -1639,7 +1641,7 @@ class RunFiles(contextlib.AbstractContextManager):
 
     def __exit__(self, kind, error, traceback):
         """Leaving run()'s loop, whatever happened: the last finished iteration saved, with its
-        curves (signals meanwhile are ignored), and the directory unlocked."""
+        curves (a signal meanwhile is held until they are written), and the directory unlocked."""
         self.stop["saving"] = True
         if self.lock is not None:   # else nothing of this run was locked: nothing to save
             try:   # the save first: nothing that may fail (printing) comes before it
@@ -1798,7 +1800,8 @@ def load_checkpoint(path, device="cpu", fit=False):
     try:
         ckpt = torch.load(path, map_location=device, weights_only=True)
     except Exception as e:   # empty, text, cut short, or a pickle that weights_only refuses
-        raise RunError(f"{path} is not a model.pt of this program ({first_line(e)})") from None
+        why = first_line(e) if not isinstance(e, KeyError) else "not a torch file"   # text
+        raise RunError(f"{path} is not a model.pt of this program ({why})") from None
     missing = [k for k in CHECKPOINT_KEYS if k not in ckpt] if isinstance(ckpt, dict) else \
         ["all (it holds a " + type(ckpt).__name__ + ")"]
     if missing:
@@ -1923,9 +1926,12 @@ def say(*args, file=None, **kw):
 def deferred_signals(flag):
     """Inside, a first Ctrl-C, SIGTERM or SIGHUP only sets flag["now"] to its number, so that
     training finishes its iteration and saves; a second one stops the iteration at once (the
-    last finished one is saved). While flag["saving"], a signal is ignored: the save ends."""
+    last finished one is saved). While flag["saving"], a signal is held until the save ends,
+    never dropped: a run that has finished then ends as usual, any other stops as after a
+    first signal. Outside the main thread (where no signal arrives) it installs nothing."""
     def handler(signum, frame):
-        if flag["saving"]:
+        if flag["saving"]:   # the save ends first; run() then acts on it
+            flag["now"] = flag["now"] or signum
             return
         if flag["now"]:
             raise KeyboardInterrupt
@@ -1933,8 +1939,9 @@ def deferred_signals(flag):
         say(f"\n{signal.Signals(signum).name}: finishing this iteration and saving (again: "
             "stop now, keep the last finished one)", file=sys.stderr)
 
-    previous = {s: signal.signal(s, handler) for s in STOP_SIGNALS
-                if s == signal.SIGINT or signal.getsignal(s) is not signal.SIG_IGN}   # nohup
+    main = threading.current_thread() is threading.main_thread()
+    previous = {s: signal.signal(s, handler) for s in STOP_SIGNALS if main and (
+        s == signal.SIGINT or signal.getsignal(s) is not signal.SIG_IGN)}   # nohup: ignored
     try:
         yield flag
     finally:
@@ -2414,10 +2421,18 @@ def study_worker(stop, parent):
     if os.getppid() != parent:   # it died before that
         os._exit(128 + signal.SIGTERM)
 
+    def watch():   # any OS: a study gone (a new parent) is a SIGTERM, which run() saves on
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os.kill(os.getpid(), signal.SIGTERM)
+    threading.Thread(target=watch, daemon=True).start()
+
 
 def study_job(cfg, scene):
     """One run of a study, in a worker: trained or resumed, then evaluated. Returns
     (status, solved_at, wall seconds), status 'done', 'stopped' or 'interrupted'."""
+    if os.getppid() != STUDY_PARENT:   # the study is gone, so is this worker: no next run
+        os._exit(128 + signal.SIGTERM)
     if STUDY_STOP.is_set():
         return "stopped", None, 0.0
     SCENES.setdefault(scene.name, scene)   # a user's scene, registered in the study's process
@@ -2429,6 +2444,8 @@ def study_job(cfg, scene):
         if os.getppid() != STUDY_PARENT:   # the study is gone: so is this worker
             os._exit(128 + signal.SIGTERM)
         return "interrupted", None, 0.0
+    if os.getppid() != STUDY_PARENT:   # it ended during the final save: saved, and gone
+        os._exit(128 + signal.SIGTERM)
     evaluation(out)
     rows = read_metrics(os.path.join(out, "metrics.csv"))
     return "done", solved_at(rows), rows[-1]["wall_s"]
@@ -2447,18 +2464,19 @@ def run_all(cfgs, jobs):
     pool = ProcessPoolExecutor(jobs, context, initializer=study_worker,
                                initargs=(stop, os.getpid()))
 
-    def stop_all(again=False):   # the first time each run saves after its iteration; again:
-        stop.set()               # at once, the last finished iteration saved
+    def stop_all(again=False, signum=signal.SIGINT):   # the first time each run saves after its
+        stop.set()   # iteration, told the study's own signal; again: at once, the last saved
         for process in workers:
             with contextlib.suppress(OSError):
                 if os.name == "posix":
-                    os.kill(process.pid, signal.SIGTERM if again else signal.SIGINT)
+                    os.kill(process.pid, signal.SIGTERM if again else signum)
                 elif again:   # Windows: no signal to pass on; the runs stop at the deadline
                     process.terminate()
 
     def on_signal(signum, frame):   # a signal to the study: it stops, and says so
-        signals.append(signum)
-        stop_all(again=len(signals) > 1)
+        signals.append(signum)   # passed on as it came, but SIGHUP, which nohup may ignore
+        stop_all(again=len(signals) > 1, signum=getattr(signal, "SIGHUP", None) != signum and
+                 signum or signal.SIGTERM)
     previous, futures = {s: signal.signal(s, on_signal) for s in STOP_SIGNALS}, {}
     try:
         futures = {pool.submit(study_job, cfg, get_scene(cfg.scene)): cfg for cfg in cfgs}
@@ -2930,9 +2948,9 @@ def build_parser():
                        help="with --eval: trajectories.png next to model.pt")
     group.add_argument("--gif", action="store_true",
                        help="with --eval: episode.gif next to model.pt")
-    group.add_argument("--seeds", type=int, default=STUDY_SEEDS,
+    group.add_argument("--seeds", type=int, default=None,
                        help=f"seeds per algorithm for --compare (default: {STUDY_SEEDS})")
-    group.add_argument("--jobs", type=int, default=2,
+    group.add_argument("--jobs", type=int, default=None,
                        help="runs at a time for --compare (default: 2)")
     groups = {}
     for field in dataclasses.fields(Config):   # one flag per Config field; only given ones
@@ -2955,10 +2973,14 @@ def study(given, seeds, jobs):
     rows = compare(cfg, scenes, seeds, jobs)
     table = results_markdown(rows) + "\n" + improvement_markdown(rows)
     tag = figure_tag(cfg, seeds) + ("" if scenes == list(SCENES) else "__" + "__".join(scenes))
+    os.makedirs("figures", exist_ok=True)
     write_atomic(os.path.join("figures", f"results{tag}.md"), lambda f: f.write(table.encode()))
-    if not tag:
-        write_readme_results(table)   # the README shows the study of its own settings only
     say(table)
+    if not tag:   # the README shows the study of its own settings only, where there is one
+        try:
+            write_readme_results(table)
+        except (OSError, ValueError) as e:
+            say(f"the table is in figures/results.md; README.md not updated ({first_line(e)})")
 
 
 def main(argv=None):
@@ -2967,11 +2989,27 @@ def main(argv=None):
     given = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config) if f.name in args}
     if (args.render or args.gif) and args.eval is None:
         parser.error("--render and --gif draw a trained model: give --eval MODEL_PT too")
+    action = next((a for a in ("resume", "eval", "compare", "explain", "benchmark",
+                               "plot_scenes") if getattr(args, a) not in (None, False)), "train")
+    meaningless = [flag for flag, where in (
+        ("--episodes", args.episodes is not None and action != "eval"),
+        ("--seeds", args.seeds is not None and action != "compare"),
+        ("--jobs", args.jobs is not None and action != "compare"),
+        ("--overwrite", args.overwrite and action != "train"),
+        ("--render", args.render and args.gif)) if where]
+    meaningless += [f"--{k.replace('_', '-')}" for k in given if action == "eval" or (
+        action == "plot_scenes" and k != "decision_period")]   # a model's own, or no run's
+    if meaningless:
+        parser.error(f"{', '.join(meaningless)} mean{'s' * (len(meaningless) == 1)} nothing "
+                     f"{'with --' + action.replace('_', '-') if action != 'train' else 'when training'}"
+                     f"{' (--render and --gif: one of them)' if args.render and args.gif else ''}"
+                     "; drop " + ("it" if len(meaningless) == 1 else "them"))
     for flag, path in (("--eval", args.eval), ("--resume", args.resume)):
         if path is not None and not path.strip():
             parser.error(f"{flag} needs the path of a model.pt, got an empty one")
     try:
         if args.plot_scenes:
+            validate(Config(**given))   # the decision period, before anything is drawn
             for path in plot_scenes():
                 say("wrote", path)
             say(route_table(given.get("decision_period", DECISION_PERIOD)))
@@ -2980,7 +3018,8 @@ def main(argv=None):
         elif args.explain:
             explain(Config(**given))
         elif args.compare:
-            study(given, args.seeds, args.jobs)
+            study(given, STUDY_SEEDS if args.seeds is None else args.seeds,
+                  2 if args.jobs is None else args.jobs)
         elif args.eval is not None:
             episodes = (1 if args.gif else 100) if args.episodes is None else args.episodes
             most = MAX_GIF_EPISODES if args.gif else MAX_EVAL_EPISODES   # one env copy each

@@ -12,6 +12,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 import warnings
 
@@ -1358,11 +1359,17 @@ def test_a_nan_loss_stops_training_and_keeps_the_last_good_checkpoint(tmp_path, 
         return loss * float("nan") if calls["n"] > 6 else loss   # 6 = one iteration's steps
 
     monkeypatch.setattr(agv, "ppo_loss", poisoned)
-    with pytest.raises(FloatingPointError, match="policy loss is nan"):
-        agv.run(tiny_config(tmp_path, total_timesteps=10_000), quiet=True)
+    with pytest.raises(FloatingPointError, match="policy loss is nan at step 192;"):
+        agv.run(tiny_config(tmp_path, total_timesteps=10_000), quiet=True)   # its first step
     ckpt = torch.load(tmp_path / "model.pt", weights_only=True)
     assert ckpt["global_step"] == 64 + 128
     assert all(torch.isfinite(p).all() for p in ckpt["agent"].values())
+
+
+def test_a_nan_in_the_first_iteration_is_named_by_its_first_step_not_0(tmp_path, monkeypatch):
+    monkeypatch.setattr(agv, "ppo_loss", lambda *a: torch.tensor(float("nan"), requires_grad=True))
+    with pytest.raises(FloatingPointError, match="policy loss is nan at step 64;"):
+        agv.run(tiny_config(tmp_path), quiet=True)   # after the 64 warm-up steps
 
 
 def test_a_nan_mid_iteration_saves_the_finished_iteration_not_the_half_updated_weights(
@@ -1653,6 +1660,79 @@ def copy_run(src, dst):
     for name, data in files_of(src).items():
         (dst / name).write_bytes(data)
     return dst
+
+
+def test_a_signal_during_a_save_is_held_until_it_ends_and_a_finished_run_then_ends_as_usual(
+        tmp_path, monkeypatch):
+    flag = {"now": 0, "saving": True}
+    with agv.deferred_signals(flag):
+        os.kill(os.getpid(), signal.SIGTERM)   # no KeyboardInterrupt: the save goes on
+        time.sleep(0.05)
+        assert flag["now"] == signal.SIGTERM
+    real, saves = agv.RunFiles.save, []
+
+    def save_with_a_signal(self, path):   # a SIGTERM in the middle of the final save
+        if self.stop["saving"]:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.05)
+        saves.append(path)
+        real(self, path)
+    monkeypatch.setattr(agv.RunFiles, "save", save_with_a_signal)
+    out = agv.run(tiny_config(tmp_path), quiet=True)   # finished: no Interrupted
+    assert torch.load(os.path.join(out, "model.pt"), weights_only=True)["global_step"] == 64 + 3 * 128
+
+
+def test_run_works_from_a_thread_that_is_not_the_main_one(tmp_path):
+    errors = []
+
+    def train():
+        try:
+            agv.run(tiny_config(tmp_path), quiet=True)
+        except Exception as e:   # "signal only works in main thread", before
+            errors.append(e)
+    worker = threading.Thread(target=train)
+    worker.start()
+    worker.join(120)
+    assert not errors and agv.read_metrics(tmp_path / "metrics.csv")[-1]["global_step"] == 448
+
+
+def test_a_study_worker_whose_study_is_gone_takes_no_next_run(tmp_path):
+    code = ("import sys, rnd_ppo_agv as agv; agv.STUDY_PARENT = -1; "
+            "agv.study_job(agv.Config(out=sys.argv[1]), agv.SCENES['simple_static'])")
+    done = subprocess.run([sys.executable, "-c", code, str(tmp_path / "r")], cwd=os.path.dirname(
+        agv.__file__), capture_output=True, timeout=60)
+    assert done.returncode == 128 + signal.SIGTERM and not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--episodes", "3"], "--episodes means nothing when training"),
+    (["--seeds", "3"], "--seeds means nothing when training"),
+    (["--jobs", "1", "--eval", "m.pt"], "--jobs means nothing with --eval"),
+    (["--eval", "m.pt", "--render", "--gif"], "--render means nothing with --eval (--render and"),
+    (["--eval", "m.pt", "--num-envs", "4"], "--num-envs means nothing with --eval"),
+    (["--resume", "m.pt", "--overwrite"], "--overwrite means nothing with --resume"),
+    (["--plot-scenes", "--beta", "1"], "--beta means nothing with --plot-scenes"),
+    (["--plot-scenes", "--decision-period", "0"], "decision_period must lie in [1, 100], got 0"),
+])
+def test_a_flag_that_does_nothing_in_the_chosen_action_is_refused(argv, message, tmp_path,
+                                                                    monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as e:
+        agv.main(argv)
+    assert e.value.code == 2 and message in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())   # nothing drawn or trained
+
+
+def test_compare_without_a_readme_prints_its_table_and_says_so(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    row = dict(scene="simple_static", algo="rnd_ppo", seeds=1, budget=1e6, paper=0.18e6,
+               fell=0, final_return=4.9, final_len=60, success=1.0, random=0.2,
+               solved=[(1e5, 1.0)], area=[4.0])
+    monkeypatch.setattr(agv, "compare", lambda *a, **kw: [row, dict(row, algo="ppo")])
+    assert agv.main(["--compare", "--scene", "all"]) == 0
+    out = capsys.readouterr().out
+    assert "| simple_static | rnd_ppo | 1/1" in out and "README.md not updated" in out
+    assert (tmp_path / "figures" / "results.md").exists()
 
 
 def test_a_run_s_own_files_are_its_names_and_their_temporary_copies_only():
