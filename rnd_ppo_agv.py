@@ -73,7 +73,7 @@ RND_ALGOS = ("rnd_ppo", "rnd_ppo_count")   # the arms with a curiosity (beta, f_
 ALGO_LABELS = {"ppo": "PPO", "rnd_ppo": "RND-PPO",
                "rnd_ppo_count": "RND-PPO + episodic count (beyond the paper)"}
 # Each arm's own settings (figures/research.md: the tuning rounds), filled in by Config if not given
-ALGO_DEFAULTS = {"gamma": {"ppo": 0.99, "rnd_ppo": 0.999, "rnd_ppo_count": 0.999},
+ALGO_DEFAULTS = {"gamma": {"ppo": 0.999, "rnd_ppo": 0.999, "rnd_ppo_count": 0.999},
                  "std_max": {"ppo": 0.0, "rnd_ppo": 1.0, "rnd_ppo_count": 1.0},
                  "episodic_cell": {"ppo": 0.0, "rnd_ppo": 0.0, "rnd_ppo_count": 2.0}}
 MODES = {"adv_norm": ("off", "minibatch", "ml-agents"), "lr_decay": ("off", "lr", "ml-agents")}
@@ -94,8 +94,8 @@ class Config:
                           "MaxStep, reward and sensors: the paper's; shelves: ours)", COMMON)
     algo: str = _setting("rnd_ppo", "rnd_ppo: the paper's RND-PPO; ppo: the baseline, the same "
                          "loop without r_i (beta 0, f_hat untrained) with one value head (it "
-                         "has one reward), and gamma 0.99 and no std cap (its best in tuning on "
-                         "the simple scenes: figures/research.md); rnd_ppo_count: RND-PPO with "
+                         "has one reward) and no std cap (its best in tuning on the paper's "
+                         "four scenes: figures/research.md); rnd_ppo_count: RND-PPO with "
                          "r_i divided by an episodic count (beyond the paper)", COMMON)
     seed: int = _setting(1, "seeds torch, numpy and the arena", COMMON)
     total_timesteps: int = _setting(300_000, "training length in decisions, summed over envs "
@@ -766,8 +766,9 @@ def total_loss(agent, mb, cfg, clip_eps, ent_coef):
 #   line 14     r_e as Eq. (2) gives it (ML-Agents; --norm-r-e)
 #   lines 15-16 a value head per reward, line 15's sum taken over their advantages (ML-Agents'
 #               heads; --value-heads 1); ML-Agents averages them and normalises them over
-#               T_m (--adv-norm ml-agents); r_e's discount 0.999 (ours, round 8; ML-Agents:
-#               0.99, --gamma 0.99); GAE lambda 0.95 (ML-Agents; Eq. 4 is --gae-lambda 1)
+#               T_m (--adv-norm ml-agents); r_e's discount 0.999 (ours, rounds 8 and 12;
+#               ML-Agents: 0.99, --gamma 0.99); GAE lambda 0.95 (ML-Agents; Eq. 4 is
+#               --gae-lambda 1)
 #   lines 17-20 minibatches of transitions, not episodes (PPO's implementations; no flag);
 #               line 19 adds to Eq. (6) the critic's error (--vf-coef; ML-Agents clips it
 #               with epsilon: no flag), an entropy bonus (ML-Agents; --ent-coef 0) and a

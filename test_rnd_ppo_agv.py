@@ -1082,7 +1082,7 @@ def test_the_arms_are_the_paper_s_rnd_ppo_the_count_beyond_it_and_ppo_with_its_o
     assert agv.Config().algo == "rnd_ppo" and paper.episodic_cell == 0.0   # the paper's r_i
     assert count.episodic_cell == 2.0 and ppo.episodic_cell == 0.0
     assert (paper.gamma, paper.std_max) == (count.gamma, count.std_max) == (0.999, 1.0)
-    assert (ppo.gamma, ppo.std_max) == (0.99, 0.0) and agv.value_heads(ppo) == 1
+    assert (ppo.gamma, ppo.std_max) == (0.999, 0.0) and agv.value_heads(ppo) == 1   # round 12
     assert agv.value_heads(paper) == agv.value_heads(count) == 2
     for a, b in ((paper, count), (count, ppo), (ppo, paper)):   # the study switches arms so
         assert agv.for_algo(a, b.algo) == b
