@@ -1687,6 +1687,10 @@ def own_run_problem(out, model, ckpt, rows, on_disk):
                 f"{', '.join(differ)}; resume it in a directory of its own")
     if not rows:
         return f"has no metrics.csv rows beside it in {out}: it is not that directory's run"
+    if step > rows[-1]["global_step"]:   # its rows cut short: a crash, a copy, a full disk
+        return (f"is at step {step:,}, but {os.path.join(out, 'metrics.csv')} ends at step "
+                f"{rows[-1]['global_step']:,}: the file lost its last rows; restore it, or "
+                "resume a snapshot at or before that step")
     if step not in [r["global_step"] for r in rows]:
         return (f"is at step {step:,}, a step that {os.path.join(out, 'metrics.csv')} never "
                 "logged: it is not this directory's run")

@@ -1789,6 +1789,18 @@ def test_the_study_trains_afresh_only_a_folder_that_is_its_own_run(tmp_path, mon
     assert agv.run_status(study) == "new"
 
 
+def test_a_metrics_csv_that_lost_its_last_row_is_named_so(finished_run, tmp_path, capsys):
+    run = copy_run(finished_run, tmp_path / "run")
+    lines = (run / "metrics.csv").read_text().splitlines(keepends=True)
+    (run / "metrics.csv").write_text("".join(lines[:-1]))
+    before = files_of(run)
+    assert agv.main(["--resume", str(run / "model.pt"), "--total-timesteps", "5000",
+                     "--quiet"]) == 1
+    err = one_error_line(capsys)
+    assert "the file lost its last rows" in err and "not this directory's run" not in err
+    assert files_of(run) == before
+
+
 def test_a_run_with_snapshots_but_no_model_pt_is_told_to_resume_its_latest(finished_run,
                                                                              tmp_path, capsys):
     run = copy_run(finished_run, tmp_path / "run")
