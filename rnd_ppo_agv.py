@@ -1337,7 +1337,8 @@ SNAPSHOTS = (25, 50, 75)  # percent of training at which a copy of model.pt is k
 CHECKPOINT_EVERY = 50     # iterations between two writes of model.pt (also at the end)
 PARTS = ("agent", "rnd", "opt", "rnd_opt", "obs_norm", "r_e_norm", "r_i_norm")   # of state
 RUN_FILES = ("config.json", "metrics.csv", "model.pt", "model_*pct.pt", "model_step*.pt",
-             "curves.png", "eval.json", "trajectories.png", "episode.gif")   # --eval's last two
+             "curves.png", "eval.json", "resumes.json", "trajectories.png", "episode.gif")
+# resumes.json: {"resumed_at": [step, ...]}, the step of each resume; the last two: --eval's
 LOCK = "run.lock"   # held by the one process that writes the directory (RunFiles.take_lock)
 
 
@@ -1350,6 +1351,14 @@ def own_file(name):
         if cut >= 2 and parts[cut - 1].isdigit():
             name = ".".join(parts[:cut - 1])
     return name == LOCK or any(fnmatch.fnmatchcase(name, p) for p in RUN_FILES)
+
+
+def resumed_at(out):   # the steps at which the run in `out` was resumed (resumes.json)
+    with contextlib.suppress(OSError, RunError):
+        steps = read_json(os.path.join(out, "resumes.json")).get("resumed_at", [])
+        if isinstance(steps, list) and all(isinstance(x, int) for x in steps):
+            return steps
+    return []
 
 
 def step_of(path):   # a checkpoint's step, -1 if it cannot be read
@@ -1503,6 +1512,10 @@ class RunFiles(contextlib.AbstractContextManager):
         if ckpt is not None:
             self.step = self.step0 = ckpt["global_step"]
             self.check_own_run(resume, ckpt, held, config)
+            # a resume goes on with new episodes (the arena's are not in a checkpoint): say so
+            steps = [s for s in resumed_at(self.out) if s < self.step0] + [self.step0]
+            write_atomic(os.path.join(self.out, "resumes.json"), lambda f: f.write(
+                json.dumps({"resumed_at": steps}).encode()))
         # eval.json rates a model that now trains on; --overwrite removes the old run's files
         for name in os.listdir(self.out):
             if name == "eval.json" or overwrite and resume is None and own_file(name) and \
@@ -2596,6 +2609,7 @@ def compare(cfg, scenes, seeds, jobs=2, fig_dir="figures"):
                               final_len=mean_of([m[-1]["ep_len_mean"] for m in ms]),
                               fell=sum(bool(solved_at(m)) and m[-1]["return_mean"] < FELL_BELOW
                                        for m in ms), area=[curve_area(m) for m in ms],
+                              resumed=sum(bool(resumed_at(run_dir(c))) for c in by_algo[algo]),
                               success=np.mean([evaluation(run_dir(c)) for c in by_algo[algo]])))
         trained = sum(c in todo for cs in by_algo.values() for c in cs)
         say(f"{scene}: {trained} runs trained, {len(ALGOS) * seeds - trained} reused; figures in "
@@ -2669,7 +2683,10 @@ def results_markdown(table):
         area = "{:.2f} ({:.2f} to {:.2f})".format(*bootstrap(lambda a: a.mean(-1), r["area"]))
         lines.append(f"| {r['scene']} | {algo} | {count} | {steps} | {paper} | {area} | {r['fell']}"
                      f" | {final[0]} | {final[1]} | {r['success']:.0%} | {r['random']:.0%} |")
-    return "\n".join(lines) + "\n"
+    resumed = sum(r.get("resumed", 0) for r in table)   # they went on with new episodes
+    return "\n".join(lines) + "\n" + (f"\nRuns resumed after a stop: {resumed} of "
+                                      f"{sum(r['seeds'] for r in table)} (resumes.json).\n"
+                                      if resumed else "")
 
 
 IMPROVEMENT = (("rnd_ppo", "ppo"), ("rnd_ppo_count", "rnd_ppo"))   # the pairs the study weighs

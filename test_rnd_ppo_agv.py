@@ -1789,6 +1789,24 @@ def test_the_study_trains_afresh_only_a_folder_that_is_its_own_run(tmp_path, mon
     assert agv.run_status(study) == "new"
 
 
+def test_a_resume_is_recorded_with_its_step_and_the_study_s_table_counts_resumed_runs(
+        finished_run, tmp_path):
+    run = copy_run(finished_run, tmp_path / "run")
+    assert agv.resumed_at(run) == []   # trained straight through
+    step = torch.load(run / "model.pt", weights_only=True)["global_step"]
+    for total in (step + 128, step + 256):
+        assert agv.main(["--resume", str(run / "model.pt"), "--total-timesteps", str(total),
+                         "--quiet"]) == 0
+    assert json.loads((run / "resumes.json").read_text()) == {"resumed_at": [step, step + 128]}
+    assert agv.own_file("resumes.json")
+    row = dict(scene="s", algo="rnd_ppo", seeds=2, budget=1e6, paper=None, fell=0,
+               final_return=4.0, final_len=100, success=0.8, random=0.1,
+               solved=[None, None], area=[1.0, 1.0])
+    assert "resumed" not in agv.results_markdown([row])
+    assert "Runs resumed after a stop: 1 of 2 (resumes.json)." in agv.results_markdown(
+        [dict(row, resumed=1)])
+
+
 def test_a_metrics_csv_that_lost_its_last_row_is_named_so(finished_run, tmp_path, capsys):
     run = copy_run(finished_run, tmp_path / "run")
     lines = (run / "metrics.csv").read_text().splitlines(keepends=True)
