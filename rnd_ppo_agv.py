@@ -52,6 +52,20 @@ try:   # the run directory's lock (RunFiles.take_lock): fcntl on POSIX; elsewher
 except ImportError:
     fcntl = None
 
+
+def _stopped_while_starting(signum, frame):   # nothing has started: nothing to save
+    if "Interrupted" in globals():   # main() is on: it says so and exits 128 + signum
+        raise Interrupted(f"{signal.Signals(signum).name} before the run began", signum)
+    print(f"{signal.Signals(signum).name} while starting: nothing was run", file=sys.stderr)
+    raise SystemExit(128 + signum)
+
+
+if __name__ in ("__main__", "__mp_main__"):   # as a script or a study's worker, not imported
+    for _name in ("SIGINT", "SIGTERM", "SIGHUP"):   # a stop signal while torch loads
+        _s = getattr(signal, _name, None)
+        if _s is not None and signal.getsignal(_s) is not signal.SIG_IGN:   # nohup's stays
+            signal.signal(_s, _stopped_while_starting)
+
 import numpy as np
 import pymunk
 import pymunk.batch
@@ -1380,7 +1394,8 @@ def folder_problem(out, cfg=None):
         return f"{os.path.join(out, folders[0])} is not a file; move it out of the way"
     if others:
         return (f"{out} holds what no run writes ({', '.join(others[:4])}"
-                f"{', ...' if len(others) > 4 else ''}): a run takes only an empty folder or its own")
+                f"{', ...' if len(others) > 4 else ''}): a run takes only an empty folder or "
+                "its own")
     config = os.path.join(out, "config.json")
     if not os.path.exists(config):
         return None
@@ -3022,8 +3037,9 @@ def main(argv=None):
     meaningless += [f"--{k.replace('_', '-')}" for k in given if action == "eval" or (
         action == "plot_scenes" and k != "decision_period")]   # a model's own, or no run's
     if meaningless:
+        where = "when training" if action == "train" else "with --" + action.replace("_", "-")
         parser.error(f"{', '.join(meaningless)} mean{'s' * (len(meaningless) == 1)} nothing "
-                     f"{'with --' + action.replace('_', '-') if action != 'train' else 'when training'}"
+                     f"{where}"
                      f"{' (--render and --gif: one of them)' if args.render and args.gif else ''}"
                      "; drop " + ("it" if len(meaningless) == 1 else "them"))
     for flag, path in (("--eval", args.eval), ("--resume", args.resume)):

@@ -1679,7 +1679,22 @@ def test_a_signal_during_a_save_is_held_until_it_ends_and_a_finished_run_then_en
         real(self, path)
     monkeypatch.setattr(agv.RunFiles, "save", save_with_a_signal)
     out = agv.run(tiny_config(tmp_path), quiet=True)   # finished: no Interrupted
-    assert torch.load(os.path.join(out, "model.pt"), weights_only=True)["global_step"] == 64 + 3 * 128
+    saved = torch.load(os.path.join(out, "model.pt"), weights_only=True)
+    assert saved["global_step"] == 64 + 3 * 128
+
+
+def test_a_stop_signal_while_the_script_starts_ends_it_in_one_line_with_nothing_written(
+        tmp_path):
+    for signum in (signal.SIGINT, signal.SIGTERM):   # torch is still loading at 0.3 s
+        out = tmp_path / f"r{signum}"
+        proc = subprocess.Popen([sys.executable, agv.__file__, "--out", str(out), "--quiet",
+                                 *TINY_FLAGS], stderr=subprocess.PIPE, text=True,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+        time.sleep(0.3)
+        proc.send_signal(signum)
+        err = proc.communicate(timeout=60)[1]
+        assert proc.returncode == 128 + signum and "Traceback" not in err, err
+        assert err.count("\n") == 1 and not out.exists()
 
 
 def test_run_works_from_a_thread_that_is_not_the_main_one(tmp_path):
