@@ -55,7 +55,7 @@ except ImportError:
 
 def _stopped_while_starting(signum, frame):   # nothing has started: nothing to save
     if "Interrupted" in globals():   # main() is on: it says so and exits 128 + signum
-        raise Interrupted(f"{signal.Signals(signum).name} before the run began", signum)
+        raise Interrupted(f"{signal.Signals(signum).name}, while no run was training", signum)
     print(f"{signal.Signals(signum).name} while starting: nothing was run", file=sys.stderr)
     raise SystemExit(128 + signum)
 
