@@ -1683,14 +1683,19 @@ def test_a_signal_during_a_save_is_held_until_it_ends_and_a_finished_run_then_en
     assert saved["global_step"] == 64 + 3 * 128
 
 
+@pytest.mark.skipif(not os.path.exists("/proc/self/maps"), reason="reads /proc (Linux)")
 def test_a_stop_signal_while_the_script_starts_ends_it_in_one_line_with_nothing_written(
         tmp_path):
-    for signum in (signal.SIGINT, signal.SIGTERM):   # torch is still loading at 0.3 s
+    for signum in (signal.SIGINT, signal.SIGTERM):
         out = tmp_path / f"r{signum}"
         proc = subprocess.Popen([sys.executable, agv.__file__, "--out", str(out), "--quiet",
                                  *TINY_FLAGS], stderr=subprocess.PIPE, text=True,
                                 preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-        time.sleep(0.3)
+        for _ in range(200):   # numpy loaded: the imports are under way, torch's still to come
+            with open(f"/proc/{proc.pid}/maps") as maps:
+                if "numpy" in maps.read():
+                    break
+            time.sleep(0.01)
         proc.send_signal(signum)
         err = proc.communicate(timeout=60)[1]
         assert proc.returncode == 128 + signum and "Traceback" not in err, err
