@@ -61,8 +61,7 @@ def _stopped_while_starting(signum, frame):   # nothing has started: nothing to 
 
 
 if __name__ in ("__main__", "__mp_main__"):   # as a script or a study's worker, not imported
-    for _name in ("SIGINT", "SIGTERM", "SIGHUP"):   # a stop signal while torch loads
-        _s = getattr(signal, _name, None)
+    for _s in (getattr(signal, n, None) for n in ("SIGINT", "SIGTERM", "SIGHUP")):   # torch loads
         if _s is not None and signal.getsignal(_s) is not signal.SIG_IGN:   # nohup's stays
             signal.signal(_s, _stopped_while_starting)
 
@@ -90,9 +89,6 @@ ALGO_LABELS = {"ppo": "PPO", "rnd_ppo": "RND-PPO",
 ALGO_DEFAULTS = {"gamma": {"ppo": 0.999, "rnd_ppo": 0.999, "rnd_ppo_count": 0.999},
                  "std_max": {"ppo": 0.0, "rnd_ppo": 1.0, "rnd_ppo_count": 1.0},
                  "episodic_cell": {"ppo": 0.0, "rnd_ppo": 0.0, "rnd_ppo_count": 2.0}}
-MODES = {"adv_norm": ("off", "minibatch", "ml-agents"), "lr_decay": ("off", "lr", "ml-agents")}
-# What a saved false or true of these meant, before they had modes (run files of older versions)
-OLD_MODES = {name: dict(zip((False, True), modes[:2])) for name, modes in MODES.items()}
 
 
 def _setting(default, help, group=HYPER):
@@ -767,41 +763,40 @@ def total_loss(agent, mb, cfg, clip_eps, ent_coef):
 # normalisation, the minibatches), ppo/optimizer_torch.py (losses, schedules),
 # torch_entities/components/reward_providers/rnd_reward_provider.py, torch_entities/layers.py.
 #   the budget  300k steps, the study 1M (the paper's); its text and axes say "episodes" where
-#               ML-Agents counts decisions, and 0.18M episodes of 280 steps would be 50M
-#               steps: we read steps (--total-timesteps)
+#               ML-Agents counts decisions, and 0.18M episodes of 280 steps would be 50M steps: we
+#               read steps (--total-timesteps)
 #   line 6      a running normaliser, warmed up by 2,048 random decisions (the RND paper;
 #               --warmup-steps 0 is line 6 as written), clipped to [-5, 5] (no flag); ML-Agents
 #               normalises only with normalize: true, off by default (no flag)
-#   lines 7-12  r_i once on every s_t+1 of T_m, then N_pre steps on minibatches of it: lines
-#               8-9's fresh samples are T_m's (RND's implementations; ML-Agents: a step on each
-#               PPO minibatch, r_i summed over k and never normalised; no flag)
+#   lines 7-12  r_i once on every s_t+1 of T_m, then N_pre steps on minibatches of it: lines 8-9's
+#               fresh samples are T_m's (RND's implementations; ML-Agents: a step on each PPO
+#               minibatch, r_i summed over k and never normalised; no flag)
 #   line 13     r_i's return std over about the last 10,240 returns (ours, rounds 4 and 8;
 #               --r-i-window 0: over the whole run, RND's recipe)
 #   line 14     r_e as Eq. (2) gives it (ML-Agents; --norm-r-e)
 #   lines 15-16 a value head per reward, line 15's sum taken over their advantages (ML-Agents'
-#               heads; --value-heads 1); ML-Agents averages them and normalises them over
-#               T_m (--adv-norm ml-agents); r_e's discount 0.999 (ours, rounds 8 and 12;
-#               ML-Agents: 0.99, --gamma 0.99); GAE lambda 0.95 (ML-Agents; Eq. 4 is
-#               --gae-lambda 1)
-#   lines 17-20 minibatches of transitions, not episodes (PPO's implementations; no flag);
-#               line 19 adds to Eq. (6) the critic's error (--vf-coef; ML-Agents clips it
-#               with epsilon: no flag), an entropy bonus (ML-Agents; --ent-coef 0) and a
-#               penalty on a mean outside the action box (ours, round 1; --bound-coef 0);
-#               each step's gradient norm clipped to 0.5 (the PPO implementation details;
-#               ML-Agents clips none: --max-grad-norm 1e9); Eq. (5)'s ratio of the two forces'
-#               joint probability (ML-Agents clips it per force; no flag)
-#   the policy  a std capped at 1 by a clamp, so a std pushed above it stays at 1 (ours,
-#               round 2; --std-max 0); the env clips the sample to [-1, 1] (ML-Agents sends
-#               clamp(a, -3, 3) / 3; no flag); constant step size, epsilon and entropy weight
-#               (ours, round 9; ML-Agents decays all three: --lr-decay ml-agents)
-#   sizes       B 256, T_m 16 x 64, entropy 0.01, predictor lr 1e-3, beta 2 on r_i_hat, f and
-#               f_hat 76 -> 64 -> 64 -> k = 64 (ours, rounds 1-2; ML-Agents: 1024, 10240, 5e-3,
-#               1e-4, strength 1.0 on raw r_i (0.01 in its PyramidsRND example), 76 -> 128 ->
-#               128; each its flag); tanh in theta, LeakyReLU in f and f_hat, and Adam's eps
-#               1e-5 for theta (ML-Agents: Swish in all, and torch's 1e-8; no flag)
-#   the arena   5 physics steps per decision (ML-Agents' DecisionRequester; the paper gives
-#               none: --decision-period), chosen as at 2 and 1 the PPO baseline fails
-#               simple_static, which the paper's PPO solves; MaxStep counts decisions
+#               heads; --value-heads 1); ML-Agents averages them and normalises them over T_m
+#               (--adv-norm ml-agents); r_e's discount 0.999 (ours, rounds 8 and 12; ML-Agents:
+#               0.99, --gamma 0.99); GAE lambda 0.95 (ML-Agents; Eq. 4 is --gae-lambda 1)
+#   lines 17-20 minibatches of transitions, not episodes (PPO's implementations; no flag); line 19
+#               adds to Eq. (6) the critic's error (--vf-coef; ML-Agents clips it with epsilon: no
+#               flag), an entropy bonus (ML-Agents; --ent-coef 0) and a penalty on a mean outside
+#               the action box (ours, round 1; --bound-coef 0); each step's gradient norm clipped to
+#               0.5 (the PPO implementation details; ML-Agents clips none: --max-grad-norm 1e9); Eq.
+#               (5)'s ratio of the two forces' joint probability (ML-Agents clips it per force; no
+#               flag)
+#   the policy  a std capped at 1 by a clamp, so a std pushed above it stays at 1 (ours, round 2;
+#               --std-max 0); the env clips the sample to [-1, 1] (ML-Agents sends clamp(a, -3, 3) /
+#               3; no flag); constant step size, epsilon and entropy weight (ours, round 9;
+#               ML-Agents decays all three: --lr-decay ml-agents)
+#   sizes       B 256, T_m 16 x 64, entropy 0.01, predictor lr 1e-3, beta 2 on r_i_hat, f and f_hat
+#               76 -> 64 -> 64 -> k = 64 (ours, rounds 1-2; ML-Agents: 1024, 10240, 5e-3, 1e-4,
+#               strength 1.0 on raw r_i (0.01 in its PyramidsRND example), 76 -> 128 -> 128; each
+#               its flag); tanh in theta, LeakyReLU in f and f_hat, and Adam's eps 1e-5 for theta
+#               (ML-Agents: Swish in all, and torch's 1e-8; no flag)
+#   the arena   5 physics steps per decision (ML-Agents' DecisionRequester; the paper gives none:
+#               --decision-period), chosen as at 2 and 1 the PPO baseline fails simple_static, which
+#               the paper's PPO solves; MaxStep counts decisions
 # rnd_ppo_count also divides r_i by the root of this episode's visits to the AGV's cell
 # (EpisodicCount after train(), NGU's count form; README: What RND does, How a run fails).
 
@@ -871,13 +866,11 @@ def collect(arena, agent, obs_norm, obs, rng, T):
         if finals.any():
             v_final[finals] = agent.value(torch.as_tensor(obs_norm.normalise(s_next[finals]),
                                                           device=device)).cpu().numpy()
-        # V(s_t+1) for line 16, three cases. Within an episode, the next state's value: V(s_t)
-        # of the next decision, V(obs) after the last one
+        # V(s_t+1) for line 16, three cases. The next state's value (V(obs) after the last):
         v_next = np.concatenate([v[1:], v_last[None]])
         # an episode cut by MaxStep would have gone on: its final observation's value
         v_next[truncated] = v_final[truncated]
-        # r_i's head (H = 2) at every end, a termination too: r_i's return never ends (where
-        # an episode terminated, gae drops V(s_t+1) of r_e's head, or of the one head on r)
+        # r_i's head (H = 2) at every end: its return never ends (gae drops r_e's at a termination)
         v_next[terminated, 1:] = v_final[terminated, 1:]
         batch = dict(s_hat=s_hat, s_next=s_next, a=a, r_e=r_e, terminated=terminated,
                      truncated=truncated, done=done, logp=logp.cpu().numpy().reshape(T, num_envs),
@@ -1134,6 +1127,9 @@ def bytes_needed(cfg):
         + cfg.num_envs * 20_000   # an arena copy's bodies, shapes and rays
 
 
+MODES = {"adv_norm": ("off", "minibatch", "ml-agents"), "lr_decay": ("off", "lr", "ml-agents")}
+# What a saved false or true of these meant, before they had modes (run files of older versions)
+OLD_MODES = {name: dict(zip((False, True), modes[:2])) for name, modes in MODES.items()}
 CHOICES = dict(algo=ALGOS, value_heads=(1, 2), rnd_input=tuple(RND_INPUTS),
                device=("auto", "cpu", "cuda"), target_obs=TARGET_OBS, **MODES)
 
