@@ -56,8 +56,8 @@ except ImportError:
 def _stopped_while_starting(signum, frame):   # nothing has started: nothing to save
     if "Interrupted" in globals():   # main() is on: it says so and exits 128 + signum
         raise Interrupted(f"{signal.Signals(signum).name}, while no run was training", signum)
-    print(f"{signal.Signals(signum).name} while starting: nothing was run", file=sys.stderr)
-    raise SystemExit(128 + signum)
+    sys.stderr.write(f"{signal.Signals(signum).name} while starting: nothing was run\n")
+    os._exit(128 + signum)   # at once: an exception inside an import can be wrapped in another
 
 
 if __name__ in ("__main__", "__mp_main__"):   # as a script or a study's worker, not imported
