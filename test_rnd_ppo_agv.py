@@ -2803,6 +2803,32 @@ def test_a_signal_to_the_study_alone_stops_all_of_it_saving_within_ten_seconds(t
 
 
 @slow
+def test_the_study_passes_a_sigterm_on_to_its_runs_as_sigterm(tmp_path):
+    code, took, output = study_stops_at(tmp_path, [signal.SIGTERM])   # a scheduler's stop
+    assert code == 128 + signal.SIGTERM and took < agv.STUDY_GRACE + 5
+    assert "SIGTERM: finishing" in output and "SIGINT" not in output   # the workers were told
+
+
+@slow   # one_study trains a study
+def test_a_sigterm_during_the_study_s_final_table_ends_it_in_one_line(
+        tmp_path, monkeypatch, capsys, one_study, stop_signals_default):
+    cfg, runs = study_folders(tmp_path, monkeypatch, one_study)   # every run done: no training
+    (tmp_path / "README.md").write_text("<!-- results:start -->\nold\n<!-- results:end -->\n")
+    signal.signal(signal.SIGTERM, agv._stopped_while_starting)   # what the script installs
+    real = agv.results_markdown
+
+    def signalled(table):   # the signal arrives while the table is being made
+        os.kill(os.getpid(), signal.SIGTERM)
+        return real(table)
+    monkeypatch.setattr(agv, "results_markdown", signalled)
+    argv = ["--compare", "--scene", "simple_static", "--seeds", "1", "--total-timesteps",
+            str(cfg.total_timesteps), *[f"--{k.replace('_', '-')}={v}" for k, v in TINY.items()]]
+    assert agv.main(argv) == 128 + signal.SIGTERM
+    assert capsys.readouterr().err == "interrupted: SIGTERM, while no run was training\n"
+    assert "old" in (tmp_path / "README.md").read_text()   # nothing half-written
+
+
+@slow
 def test_a_second_signal_to_the_study_ends_it_too(tmp_path):
     code, took, output = study_stops_at(tmp_path, [signal.SIGINT, signal.SIGINT])
     assert code == 130 and took < agv.STUDY_GRACE + 5
