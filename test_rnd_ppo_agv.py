@@ -2645,6 +2645,29 @@ def test_a_study_names_a_run_it_did_not_finish_and_ends_with_its_workers(tmp_pat
         assert steps == sorted(set(steps)) and steps[-1] >= 30_000
 
 
+@slow
+def test_a_study_killed_during_a_run_s_final_save_leaves_no_worker_and_starts_no_next_run(
+        tmp_path):
+    total = 8192
+    study = study_command(tmp_path, total)   # three runs, two workers: one run waits
+    pids, deadline = worker_pids(tmp_path, study), time.time() + 120
+    while time.time() < deadline and not any(   # a run's last row is logged: its save begins
+            (rows := rows_of(m)) and rows[-1]["global_step"] >= total
+            for m in tmp_path.glob("runs/*/metrics.csv")):
+        time.sleep(0.02)
+    study.kill()   # kill -9: no handler, the workers are told only by the kernel or their watch
+    study.wait()
+    deadline = time.time() + 10
+    while any(os.path.exists(f"/proc/{p}") and "Z" not in open(f"/proc/{p}/stat").read().split()[2]
+              for p in pids) and time.time() < deadline:
+        time.sleep(0.2)
+    assert time.time() < deadline, "a worker outlived its study"
+    assert len(list(tmp_path.glob("runs/*/metrics.csv"))) == 2   # the queued run never began
+    for model in tmp_path.glob("runs/*/model.pt"):   # what was saved is whole
+        assert torch.load(model, weights_only=True)["global_step"] in [
+            r["global_step"] for r in rows_of(model.parent / "metrics.csv")]
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--compare", "--seeds", "0"], "--seeds must lie in 1..1000"),
     (["--compare", "--seeds", "100000000"], "--seeds must lie in 1..1000"),
