@@ -2621,6 +2621,18 @@ def worker_pids(tmp_path, study):
     return pids
 
 
+def alive_after(pids, seconds):
+    """Those of `pids` still running (not zombies) after waiting up to `seconds` for them."""
+    def running(p):
+        with contextlib.suppress(OSError):
+            return "Z" not in open(f"/proc/{p}/stat").read().split()[2]
+        return False
+    deadline = time.time() + seconds
+    while any(map(running, pids)) and time.time() < deadline:
+        time.sleep(0.2)
+    return [p for p in pids if running(p)]
+
+
 @slow
 def test_a_study_names_a_run_it_did_not_finish_and_ends_with_its_workers(tmp_path):
     study = study_command(tmp_path, 30_000)   # a worker interrupted: no table, exit 1
@@ -2631,11 +2643,7 @@ def test_a_study_names_a_run_it_did_not_finish_and_ends_with_its_workers(tmp_pat
     pids = worker_pids(tmp_path, study)
     study.kill()
     study.wait()
-    deadline = time.time() + 30
-    while any(os.path.exists(f"/proc/{p}") and "Z" not in open(f"/proc/{p}/stat").read().split()[2]
-              for p in pids) and time.time() < deadline:
-        time.sleep(0.2)
-    assert time.time() < deadline, "the workers outlived their study"
+    assert not alive_after(pids, 30), "the workers outlived their study"
     study = study_command(tmp_path, 30_000)   # the same command goes on, each step once
     output, _ = study.communicate(timeout=300)
     assert study.returncode == 0 and "| simple_static | ppo |" in output, output
@@ -2657,11 +2665,7 @@ def test_a_study_killed_during_a_run_s_final_save_leaves_no_worker_and_starts_no
         time.sleep(0.02)
     study.kill()   # kill -9: no handler, the workers are told only by the kernel or their watch
     study.wait()
-    deadline = time.time() + 10
-    while any(os.path.exists(f"/proc/{p}") and "Z" not in open(f"/proc/{p}/stat").read().split()[2]
-              for p in pids) and time.time() < deadline:
-        time.sleep(0.2)
-    assert time.time() < deadline, "a worker outlived its study"
+    assert not alive_after(pids, 10), "a worker outlived its study"
     assert len(list(tmp_path.glob("runs/*/metrics.csv"))) == 2   # the queued run never began
     for model in tmp_path.glob("runs/*/model.pt"):   # what was saved is whole
         assert torch.load(model, weights_only=True)["global_step"] in [
@@ -2808,11 +2812,7 @@ def study_stops_at(tmp_path, signals):
         study.send_signal(signum)   # to the study's own process only (kill -INT)
     output, _ = study.communicate(timeout=60)
     took = time.time() - start - 2.5 * (len(signals) - 1)
-    deadline = time.time() + 10
-    while any(os.path.exists(f"/proc/{p}") and "Z" not in open(f"/proc/{p}/stat").read().split()[2]
-              for p in pids) and time.time() < deadline:
-        time.sleep(0.2)
-    assert time.time() < deadline, "the workers outlived their study"
+    assert not alive_after(pids, 10), "the workers outlived their study"
     for model in tmp_path.glob("runs/*/model.pt"):   # each run saved what it had finished
         steps = rows_of(model.parent / "metrics.csv")
         assert torch.load(model, weights_only=True)["global_step"] == steps[-1]["global_step"]
